@@ -1,0 +1,1 @@
+"""Ego policies evaluated in tae-stress environments."""

@@ -1,0 +1,1 @@
+"""Benchmarks of tae-stress; each writes its figures as JSON under ``benchmarks/results/``."""
