@@ -1,0 +1,31 @@
+"""The tae-stress command line."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+from tae_env.cli import main
+
+
+def test_help_lists_subcommands():
+    out = subprocess.run([sys.executable, "-m", "tae_env.cli", "data", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0
+    for name in ("synth", "import", "stats", "fit-headway"):
+        assert name in out.stdout
+
+
+def test_synth_then_stats(tmp_path, capsys):
+    out = tmp_path / "d"
+    assert main(["data", "synth", "--out", str(out), "--scenes", "1", "--duration", "6", "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "time headway (steady following)" in text and "log-normal" in text
+    assert main(["data", "stats", str(out)]) == 0
+    assert "intention" in capsys.readouterr().out
+
+
+def test_errors_are_reported_without_traceback(tmp_path, capsys):
+    assert main(["data", "synth", "--out", str(tmp_path / "x"), "--scenes", "0", "--quiet"]) == 2
+    assert "scenes must be an integer >= 1" in capsys.readouterr().err
+    assert main(["data", "stats", str(tmp_path)]) == 2
+    assert "manifest.json is missing" in capsys.readouterr().err
