@@ -90,7 +90,7 @@ def steady_following_labels(
     lead = leader[veh, frames]
     hw = headway[veh, frames]
     speed = scene.speed[veh, frames]
-    accel = np.gradient(scene.speed, DT_S, axis=1)[veh, frames]
+    accel = np.gradient(speed, DT_S, axis=1)  # over the window's own (observed) frames only
     lane = scene.lane[veh, frames]
     lead_speed = scene.speed[lead.clip(0), frames]
     steady = (

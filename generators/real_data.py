@@ -59,8 +59,23 @@ DEFAULT_LANE_WIDTH_M = 3.7
 PERIOD_ID_OFFSET = 1_000_000
 
 NGSIM_COLUMNS = (
-    "Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "Local_X", "Local_Y", "Global_X", "Global_Y",
-    "v_Length", "v_Width", "v_Class", "v_Vel", "v_Acc", "Lane_ID", "Preceding", "Following", "Space_Headway",
+    "Vehicle_ID",
+    "Frame_ID",
+    "Total_Frames",
+    "Global_Time",
+    "Local_X",
+    "Local_Y",
+    "Global_X",
+    "Global_Y",
+    "v_Length",
+    "v_Width",
+    "v_Class",
+    "v_Vel",
+    "v_Acc",
+    "Lane_ID",
+    "Preceding",
+    "Following",
+    "Space_Headway",
     "Time_Headway",
 )
 NGSIM_REQUIRED = ("Vehicle_ID", "Global_Time", "Local_X", "Local_Y", "v_Length", "v_Width", "v_Vel", "Lane_ID")
@@ -70,8 +85,18 @@ HIGHD_RECORDING_REQUIRED = ("frameRate", "upperLaneMarkings", "lowerLaneMarkings
 PAIR_REQUIRED = ("t", "x_follower", "v_follower", "x_leader", "v_leader", "leader_length")
 TIDY_OPTIONAL = ("preceding_width", "time_headway", "frame_id")
 TIDY_REQUIRED = (
-    "pair_id", "time", "vehicle_id", "local_x", "local_y", "v_length", "v_width", "v_vel", "lane_id", "preceding",
-    "preceding_local_y", "preceding_length",
+    "pair_id",
+    "time",
+    "vehicle_id",
+    "local_x",
+    "local_y",
+    "v_length",
+    "v_width",
+    "v_vel",
+    "lane_id",
+    "preceding",
+    "preceding_local_y",
+    "preceding_length",
 )
 
 
@@ -145,8 +170,13 @@ def _check_numeric(df: pd.DataFrame, path: Path, columns: Iterable[str], line_of
 
 
 def _read_csv(
-    path: Path, required: Iterable[str], numeric: Iterable[str], *, optional: Iterable[str] = (),
-    names: Iterable[str] | None = None, sep: str = ",",
+    path: Path,
+    required: Iterable[str],
+    numeric: Iterable[str],
+    *,
+    optional: Iterable[str] = (),
+    names: Iterable[str] | None = None,
+    sep: str = ",",
 ) -> tuple[pd.DataFrame, LineOf]:
     """Read a CSV (optionally gzipped) and check it. Returns the frame and ``line_of(row position) -> str``."""
     path = _check_path(path)
@@ -157,8 +187,13 @@ def _read_csv(
         with warnings.catch_warnings():
             warnings.simplefilter("error", pd.errors.ParserWarning)
             df = pd.read_csv(
-                path, sep=sep, header=None if names is not None else 0, names=list(names) if names else None,
-                index_col=False, skip_blank_lines=False, low_memory=False,
+                path,
+                sep=sep,
+                header=None if names is not None else 0,
+                names=list(names) if names else None,
+                index_col=False,
+                skip_blank_lines=False,
+                low_memory=False,
             )
     except pd.errors.EmptyDataError:
         raise ValueError(f"{path}: file is empty") from None
@@ -215,8 +250,13 @@ def _check_range(path: Path, line_of: LineOf, values: np.ndarray, bad: np.ndarra
 
 def _check_units(path: Path, line_of: LineOf, speed_mps: np.ndarray, lengths_m: Iterable[np.ndarray]) -> None:
     """Raise on speeds above ``MAX_SPEED_MPS`` and on non-positive lengths / widths (after conversion)."""
-    _check_range(path, line_of, speed_mps, np.abs(speed_mps) > MAX_SPEED_MPS,
-                 f"speed exceeds {MAX_SPEED_MPS:.0f} m/s after unit conversion; check the input units (m/s)")
+    _check_range(
+        path,
+        line_of,
+        speed_mps,
+        np.abs(speed_mps) > MAX_SPEED_MPS,
+        f"speed exceeds {MAX_SPEED_MPS:.0f} m/s after unit conversion; check the input units (m/s)",
+    )
     for arr in lengths_m:
         _check_range(path, line_of, arr, arr <= 0, "vehicle length/width must be positive (m)")
 
@@ -290,8 +330,17 @@ def _hold_heading(heading: np.ndarray, speed: np.ndarray) -> np.ndarray:
 
 
 def _make_track(
-    vid: int, k: np.ndarray, x: np.ndarray, y: np.ndarray, lane: np.ndarray, length: float, width: float, *,
-    window: int = SMOOTH_WINDOW, vel: tuple[np.ndarray, np.ndarray] | None = None, speed_hint: np.ndarray | None = None,
+    vid: int,
+    k: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    lane: np.ndarray,
+    length: float,
+    width: float,
+    *,
+    window: int = SMOOTH_WINDOW,
+    vel: tuple[np.ndarray, np.ndarray] | None = None,
+    speed_hint: np.ndarray | None = None,
     front: bool = True,
 ) -> _Track:
     """Smooth, differentiate and (for front positions) move to the centre. Positions in m, [n] arrays."""
@@ -363,10 +412,19 @@ def _assemble(
     xv = arr["x"][valid]
     graph = straight_lanes(centres, float(xv.min()) - 10.0, float(xv.max()) + 10.0, widths)
     return SceneTracks(
-        x=arr["x"], y=arr["y"], vx=arr["vx"], vy=arr["vy"], heading=arr["heading"], valid=valid, lane=lane,
-        lane_offset=arr["lane_offset"], length=np.array([tr.length for tr, _ in inside]),
+        x=arr["x"],
+        y=arr["y"],
+        vx=arr["vx"],
+        vy=arr["vy"],
+        heading=arr["heading"],
+        valid=valid,
+        lane=lane,
+        lane_offset=arr["lane_offset"],
+        length=np.array([tr.length for tr, _ in inside]),
         width=np.array([tr.width for tr, _ in inside]),
-        vehicle_ids=np.array([tr.vid for tr, _ in inside], dtype=np.int64), lane_graph=graph, scene_name=name,
+        vehicle_ids=np.array([tr.vid for tr, _ in inside], dtype=np.int64),
+        lane_graph=graph,
+        scene_name=name,
     )
 
 
@@ -448,7 +506,11 @@ def _read_ngsim_file(path: Path) -> tuple[pd.DataFrame, LineOf]:
             "columns (see NGSIM_FORMAT.md), other layouts need a header"
         )
     return _read_csv(
-        path, NGSIM_REQUIRED, NGSIM_REQUIRED, optional=("Location",), names=None if has_header else NGSIM_COLUMNS,
+        path,
+        NGSIM_REQUIRED,
+        NGSIM_REQUIRED,
+        optional=("Location",),
+        names=None if has_header else NGSIM_COLUMNS,
         sep=sep,
     )
 
@@ -506,10 +568,19 @@ def _ngsim_file_scenes(df: pd.DataFrame, line_of: LineOf, file: Path, window: in
             if len(k) == 0:
                 continue
             lanes = lane_idx[np.clip(lane_src[idx][near], -1, len(lane_idx) - 2)]
-            tracks.append(_make_track(
-                int(vid_o[s]) + PERIOD_ID_OFFSET * int(ordinal), k, res[:, 0], res[:, 1], lanes,
-                float(np.median(length[idx])), float(np.median(width[idx])), window=window, speed_hint=res[:, 2],
-            ))
+            tracks.append(
+                _make_track(
+                    int(vid_o[s]) + PERIOD_ID_OFFSET * int(ordinal),
+                    k,
+                    res[:, 0],
+                    res[:, 1],
+                    lanes,
+                    float(np.median(length[idx])),
+                    float(np.median(width[idx])),
+                    window=window,
+                    speed_hint=res[:, 2],
+                )
+            )
         for period in _periods(tracks, PERIOD_GAP_MS // STEP_MS):
             k_min = min(int(tr.k[0]) for tr in period)
             k_max = max(int(tr.k[-1]) for tr in period)
@@ -565,8 +636,12 @@ def _highd_records(path: str | Path) -> list[tuple[SceneTracks, dict]]:
             raise ValueError(f"{rec_f}: frameRate must be > 0 (Hz), got {rate}")
         upper = _markings(rmeta["upperLaneMarkings"].iloc[0], rec_f)
         lower = _markings(rmeta["lowerLaneMarkings"].iloc[0], rec_f)
-        _check_units(tf, line_of, np.hypot(tr["xVelocity"].to_numpy(), tr["yVelocity"].to_numpy()),
-                     (tr["width"].to_numpy(), tr["height"].to_numpy()))
+        _check_units(
+            tf,
+            line_of,
+            np.hypot(tr["xVelocity"].to_numpy(), tr["yVelocity"].to_numpy()),
+            (tr["width"].to_numpy(), tr["height"].to_numpy()),
+        )
         direction = dict(zip(meta["id"].astype(np.int64), meta["drivingDirection"].astype(np.int64), strict=True))
         ids = tr["id"].to_numpy().astype(np.int64)
         unknown = np.setdiff1d(np.unique(ids), np.array(list(direction)))
@@ -599,18 +674,31 @@ def _highd_records(path: str | Path) -> list[tuple[SceneTracks, dict]]:
                 geo = np.where((geo >= 0) & (geo < len(centres)), geo, -1)
                 lanes = np.array([lane_of_id.get(int(v), -1) for v in lane_ids])
                 lanes = np.where(lanes >= 0, lanes, geo)
-                tracks.append(_make_track(
-                    int(vid), k, res[:, 0], res[:, 1], lanes, float(g["width"].median()), float(g["height"].median()),
-                    vel=(res[:, 2], res[:, 3]), front=False,
-                ))
+                tracks.append(
+                    _make_track(
+                        int(vid),
+                        k,
+                        res[:, 0],
+                        res[:, 1],
+                        lanes,
+                        float(g["width"].median()),
+                        float(g["height"].median()),
+                        vel=(res[:, 2], res[:, 3]),
+                        front=False,
+                    )
+                )
             if not tracks:
                 continue
             k_min, k_max = min(int(t.k[0]) for t in tracks), max(int(t.k[-1]) for t in tracks)
             for k0, k1 in _scene_bounds(k_min, k_max):
                 scene = _assemble(tracks, k0, k1, centres, widths, f"highd:{rec}:dir{d}:t{k0 * STEP_MS}")
                 if scene is not None:
-                    info = {"source_file": tf.name, "recording": rec, "driving_direction": d,
-                            "t_start_ms": int(k0 * STEP_MS)}
+                    info = {
+                        "source_file": tf.name,
+                        "recording": rec,
+                        "driving_direction": d,
+                        "t_start_ms": int(k0 * STEP_MS),
+                    }
                     records.append((_validated(scene, tf), info))
     return records
 
@@ -628,14 +716,14 @@ def read_highd(path: str | Path) -> list[SceneTracks]:
 # car-following pairs
 
 
-def _pair_manifest(csv: Path) -> tuple[dict | None, Path | None]:
-    """Row of the ``manifest.csv`` beside ``csv`` (same folder or its parent) that lists it, and the manifest's path."""
+def _pair_manifest(csv: Path) -> dict:
+    """Row of the ``manifest.csv`` beside ``csv`` (same folder or its parent) that lists it; {} if none does."""
     for folder in (csv.parent, csv.parent.parent):
         rows = _manifest_rows(folder / "manifest.csv")
         rel = csv.relative_to(folder).as_posix()
         if rel in rows or csv.name in rows:
-            return rows.get(rel, rows.get(csv.name)), folder / "manifest.csv"
-    return None, None
+            return rows.get(rel, rows.get(csv.name))
+    return {}
 
 
 @lru_cache(maxsize=16)
@@ -656,6 +744,13 @@ def _manifest_rows(path: Path) -> dict[str, dict]:
     return rows
 
 
+def _int_or(value, default: int) -> int:
+    try:
+        return int(value)
+    except (TypeError, ValueError):
+        return default
+
+
 def _pair_records(files: list[Path], window: int) -> list[tuple[SceneTracks, dict]]:
     records = []
     for f in files:
@@ -669,25 +764,41 @@ def _pair_records(files: list[Path], window: int) -> list[tuple[SceneTracks, dic
         order = order[np.r_[True, np.diff(t_ms[order]) > 0]]
         t_ms = t_ms[order]
         _check_jumps(f, t_ms, xf[order], np.zeros(len(order)), np.ones(len(order) - 1, bool))
-        row, mf = _pair_manifest(f)
+        row = _pair_manifest(f)
         m = re.search(r"_f(\d+)_l(\d+)", f.stem)
-        fid = int(row["follower"]) if row and "follower" in row else int(m.group(1)) if m else 1
-        lid = int(row["leader"]) if row and "leader" in row else int(m.group(2)) if m else 2
+        fid = _int_or(row.get("follower"), int(m.group(1)) if m else 1)
+        lid = _int_or(row.get("leader"), int(m.group(2)) if m else 2)
         tracks = []
         for vid, x, v, length in ((fid, xf, vf, DEFAULT_FOLLOWER_LENGTH_M), (lid, xl, vl, float(np.median(ll)))):
             vals = np.stack([x[order], v[order]], axis=1)
             k, res, _ = _resample(t_ms, vals, _jump_breaks(t_ms, x[order], np.zeros(len(order))))
-            tracks.append(_make_track(vid, k, res[:, 0], np.zeros(len(k)), np.zeros(len(k), np.int32), length,
-                                      DEFAULT_WIDTH_M, window=window, speed_hint=res[:, 1]))
+            tracks.append(
+                _make_track(
+                    vid,
+                    k,
+                    res[:, 0],
+                    np.zeros(len(k)),
+                    np.zeros(len(k), np.int32),
+                    length,
+                    DEFAULT_WIDTH_M,
+                    window=window,
+                    speed_hint=res[:, 1],
+                )
+            )
         k0 = min(int(tr.k[0]) for tr in tracks)
         k1 = max(int(tr.k[-1]) for tr in tracks) + 1
         scene = _assemble(tracks, k0, k1, np.array([0.0]), np.array([DEFAULT_LANE_WIDTH_M]), f"cf-pair:{f.stem}")
-        split = str(row["split"]) if row and "split" in row and pd.notna(row["split"]) else None
+        split = str(row["split"]) if pd.notna(row.get("split")) else None
         if split is None and f.parent.name in SPLITS:
             split = f.parent.name
-        info = {"source_file": f.name, "follower_id": fid, "leader_id": lid, "layout": "per-pair",
-                "follower_length_m": DEFAULT_FOLLOWER_LENGTH_M}
-        if row and "src" in row:
+        info = {
+            "source_file": f.name,
+            "follower_id": fid,
+            "leader_id": lid,
+            "layout": "per-pair",
+            "follower_length_m": DEFAULT_FOLLOWER_LENGTH_M,
+        }
+        if pd.notna(row.get("src")):
             info["period"] = str(row["src"])
         if split is not None:
             info["source_split"] = split
@@ -697,15 +808,14 @@ def _pair_records(files: list[Path], window: int) -> list[tuple[SceneTracks, dic
 
 def _read_tidy_table(path: Path) -> tuple[pd.DataFrame, LineOf]:
     if path.suffix == ".parquet":
-        df = _canonical(_read_parquet(path), path, TIDY_REQUIRED, TIDY_OPTIONAL)
+        df = _canonical(_read_parquet(path).reset_index(drop=True), path, TIDY_REQUIRED, TIDY_OPTIONAL)
 
         def line_of(i: int) -> str:
             return f"row {i + 1}"
 
         df = _check_numeric(df, path, [c for c in TIDY_REQUIRED if c != "pair_id"], line_of)
         return df, line_of
-    return _read_csv(path, TIDY_REQUIRED, [c for c in TIDY_REQUIRED if c != "pair_id"],
-                     optional=TIDY_OPTIONAL)
+    return _read_csv(path, TIDY_REQUIRED, [c for c in TIDY_REQUIRED if c != "pair_id"], optional=TIDY_OPTIONAL)
 
 
 def _tidy_records(path: Path) -> list[tuple[SceneTracks, dict, np.ndarray, np.ndarray]]:
@@ -734,16 +844,38 @@ def _tidy_records(path: Path) -> list[tuple[SceneTracks, dict, np.ndarray, np.nd
         ):
             vals = np.stack([x, y, g["v_vel"].to_numpy()], axis=1)
             k, res, near = _resample(t_ms, vals, _jump_breaks(t_ms, x, y))
-            tracks.append(_make_track(int(vid), k, res[:, 0], res[:, 1], lanes_src[near], float(length), float(width),
-                                      window=0, speed_hint=res[:, 2]))
+            tracks.append(
+                _make_track(
+                    int(vid),
+                    k,
+                    res[:, 0],
+                    res[:, 1],
+                    lanes_src[near],
+                    float(length),
+                    float(width),
+                    window=0,
+                    speed_hint=res[:, 2],
+                )
+            )
         k0 = min(int(tr.k[0]) for tr in tracks)
         k1 = max(int(tr.k[-1]) for tr in tracks) + 1
         scene = _assemble(tracks, k0, k1, centres, widths, f"cf-tidy:{pair}")
-        info = {"source_file": path.name, "pair_id": str(pair), "layout": "tidy",
-                "follower_id": int(tracks[0].vid), "leader_id": int(tracks[1].vid)}
+        info = {
+            "source_file": path.name,
+            "pair_id": str(pair),
+            "layout": "tidy",
+            "follower_id": int(tracks[0].vid),
+            "leader_id": int(tracks[1].vid),
+        }
         frames = (t_ms // STEP_MS) - k0
-        records.append((_validated(scene, path), info, frames,
-                        thw[g.index.to_numpy()] if thw is not None else np.full(len(g), np.nan)))
+        records.append(
+            (
+                _validated(scene, path),
+                info,
+                frames,
+                thw[g.index.to_numpy()] if thw is not None else np.full(len(g), np.nan),
+            )
+        )
     return records
 
 
@@ -819,8 +951,11 @@ def headway_reproduction_error(path: str | Path) -> dict:
     if err.size == 0:
         raise ValueError(f"{tidy}: no rows with both a table time_headway and a computed headway")
     return {
-        "median_rel_error": float(np.median(err)), "mean_rel_error": float(err.mean()),
-        "p90_rel_error": float(np.quantile(err, 0.9)), "count": int(err.size), "missing": missing,
+        "median_rel_error": float(np.median(err)),
+        "mean_rel_error": float(err.mean()),
+        "p90_rel_error": float(np.quantile(err, 0.9)),
+        "count": int(err.size),
+        "missing": missing,
         "pairs": len(records),
     }
 
@@ -861,6 +996,10 @@ def import_dataset(fmt: str, path: str | Path, out: str | Path, seed: int = 0, p
     if not records:
         raise ValueError(f"{path}: no scenes found in the input")
     root = Path(out)
+    if root.exists() and any(root.iterdir()):
+        raise ValueError(
+            f"{root} is not empty; choose an empty --out directory (an import is never mixed with other files)"
+        )
     root.mkdir(parents=True, exist_ok=True)
     config = WindowConfig()
     scenes, skipped = [], []
@@ -871,19 +1010,36 @@ def import_dataset(fmt: str, path: str | Path, out: str | Path, seed: int = 0, p
             skipped.append(scene.scene_name)
             continue
         rel, sha = write_shard(root, len(scenes), arrays)
-        scenes.append({"file": rel, "sha256": sha, "windows": n, "scene_name": scene.scene_name,
-                       "vehicles": scene.n_vehicles, "frames": scene.n_frames, **info})
+        scenes.append(
+            {
+                "file": rel,
+                "sha256": sha,
+                "windows": n,
+                "scene_name": scene.scene_name,
+                "vehicles": scene.n_vehicles,
+                "frames": scene.n_frames,
+                **info,
+            }
+        )
     if not scenes:
         raise ValueError(
             f"{path}: no scene has a vehicle observed for 5 s without a gap (20 history + 30 future frames at 10 Hz); "
             "nothing to import"
         )
     generator = {
-        "importer": "generators.real_data", "format": fmt, "input": str(Path(path).resolve()),
-        "window_config": dataclasses.asdict(config), "feet_to_m": FT_TO_M, "frequency_hz": 10,
-        "resampling": "linear by time", "max_gap_s": MAX_GAP_MS / 1000, "period_gap_s": PERIOD_GAP_MS / 1000,
-        "scene_s": SCENE_FRAMES * DT_S, "smoothing": f"savgol window {SMOOTH_WINDOW} order 2 (not for the tidy table)",
-        "follower_length_m": DEFAULT_FOLLOWER_LENGTH_M, "default_width_m": DEFAULT_WIDTH_M,
+        "importer": "generators.real_data",
+        "format": fmt,
+        "input": str(Path(path).resolve()),
+        "window_config": dataclasses.asdict(config),
+        "feet_to_m": FT_TO_M,
+        "frequency_hz": 10,
+        "resampling": "linear by time",
+        "max_gap_s": MAX_GAP_MS / 1000,
+        "period_gap_s": PERIOD_GAP_MS / 1000,
+        "scene_s": SCENE_FRAMES * DT_S,
+        "smoothing": f"savgol window {SMOOTH_WINDOW} order 2 (not for the tidy table)",
+        "follower_length_m": DEFAULT_FOLLOWER_LENGTH_M,
+        "default_width_m": DEFAULT_WIDTH_M,
     }
     manifest = base_manifest(source=f"real:{fmt}", generator=generator, seed=seed)
     manifest["skipped_scenes"] = skipped

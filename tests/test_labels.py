@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from generators.labels import KEEP_MAX_LATERAL_RANGE_M, leaders_and_headways
-from generators.windows import FUTURE_STEPS, HISTORY_STEPS, cut_windows, window_positions
+from generators.windows import FUTURE_STEPS, HISTORY_STEPS, WindowConfig, cut_windows, window_positions
 
 
 def test_leader_and_headway_match_constructed_gap(scene):
@@ -71,3 +71,12 @@ def test_window_geometry(scene):
     used = w["lane_mask"][i]
     assert np.all(used[rel[rel >= 0]])
     assert np.any(rel[:, 2] >= 0) and np.any(rel[:, 3] >= 0)
+
+
+def test_headway_label_at_first_observed_frames(scene):
+    # a follower observed only from frame 1 still gets its label in its first window
+    scene.valid[0, 0] = False
+    w = cut_windows(scene, 0, config=WindowConfig(stride_steps=1))
+    first = (w["vehicle_id"] == 10) & (w["present_frame"] == 20)
+    assert first.sum() == 1
+    np.testing.assert_allclose(w["headway_label"][first], 29.5 / 20.0, rtol=1e-6)
