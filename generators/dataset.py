@@ -102,6 +102,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -128,6 +129,7 @@ def write_shard(root: Path, scene_index: int, arrays: dict[str, np.ndarray]) -> 
         save_file({k: np.ascontiguousarray(v) for k, v in arrays.items()}, tmp, metadata={"scene_id": str(scene_index)})
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

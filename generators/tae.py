@@ -12,7 +12,8 @@ Pipeline for a batch of B agents (shapes in brackets):
   (standard normal prior).
 - **Discriminators D_int, D_agg, D_gauss**: one per latent group, against samples of its prior.
 - **Decoder R**: three fully-connected layers from the concatenated latents (plus, if ``decoder_context_dim`` > 0,
-  a low-dimensional projection of x) to a 30-step future [B, 30, 2] (m, relative to the present position).
+  a low-dimensional projection of x) to a 30-step future [B, 30, 2] (m, relative to the present position). With
+  ``residual_cv`` the decoder outputs the deviation from a constant-velocity extrapolation of the present velocity.
 - **Mode classifier**: scores the behavior-conditioned candidate trajectories for multi-modal prediction.
 
 The user's aggressiveness score is -u (higher = more aggressive, in prior-sigma units).
@@ -43,6 +44,7 @@ class TAEConfig:
         gauss_dim: size of the remaining latent z_gauss (the paper: 6).
         decoder_hidden: width of the decoder's hidden layers.
         decoder_context_dim: size of the projection of x the decoder also sees (0 = latents only).
+        residual_cv: decode the deviation from constant-velocity motion instead of absolute positions.
         future_steps, history_steps: trajectory lengths at 10 Hz.
         agg_mu, agg_sigma: log-normal prior of the time headway (mean and std of ln tau, tau in s).
         intention_prior: class frequencies of keep, left, right (the categorical prior).
@@ -55,6 +57,7 @@ class TAEConfig:
     gauss_dim: int = 6
     decoder_hidden: int = 128
     decoder_context_dim: int = 0
+    residual_cv: bool = True
     future_steps: int = 30
     history_steps: int = 20
     agg_mu: float = 1.0
@@ -266,23 +269,37 @@ class TAE(nn.Module):
         }
 
     def decode(
-        self, z_int: torch.Tensor, u: torch.Tensor, z_gauss: torch.Tensor, x: torch.Tensor | None = None
+        self,
+        z_int: torch.Tensor,
+        u: torch.Tensor,
+        z_gauss: torch.Tensor,
+        x: torch.Tensor | None = None,
+        v0: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Latents (z_int [B, 3], u [B, 1], z_gauss [B, G]; x [B, D] if the decoder uses context) -> [B, F, 2] (m)."""
+        """Latents (z_int [B, 3], u [B, 1], z_gauss [B, G]) -> future positions [B, F, 2] (m).
+
+        ``x`` [B, D] is needed if the decoder uses context, ``v0`` [B, 2] (present velocity, m/s) if ``residual_cv``.
+        """
         parts = [z_int, u, z_gauss]
         if self.dec_context is not None:
             if x is None:
                 raise ValueError("this TAE's decoder also needs the context feature x; pass x=")
             parts.append(self.dec_context(x))
-        out = self.decoder(torch.cat(parts, dim=-1))
-        return out.reshape(-1, self.cfg.future_steps, 2) * POS_SCALE_M
+        out = self.decoder(torch.cat(parts, dim=-1)).reshape(-1, self.cfg.future_steps, 2) * POS_SCALE_M
+        if self.cfg.residual_cv:
+            if v0 is None:
+                raise ValueError("this TAE decodes around constant velocity; pass the present velocity v0=[B, 2]")
+            t = torch.arange(1, self.cfg.future_steps + 1, dtype=out.dtype, device=out.device) * 0.1
+            out = out + v0.unsqueeze(1) * t.view(1, -1, 1)
+        return out
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Encode and reconstruct: the latents plus ``x`` [B, D] and ``traj`` [B, F, 2] (m)."""
         x = self.features(batch)
         z = self.encode_features(x)
         z["x"] = x
-        z["traj"] = self.decode(z["z_int"], z["u"], z["z_gauss"], x)
+        z["v0"] = batch["target_hist"][:, -1, 2:4]
+        z["traj"] = self.decode(z["z_int"], z["u"], z["z_gauss"], x, z["v0"])
         return z
 
     def mode_scores(self, x: torch.Tensor, trajs: torch.Tensor, latents: torch.Tensor) -> torch.Tensor:

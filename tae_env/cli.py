@@ -86,6 +86,32 @@ def _cmd_fit_headway(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train_generator(args: argparse.Namespace) -> int:
+    import torch
+
+    from generators.training import TrainConfig, train_generator
+
+    torch.set_num_threads(args.threads)
+    config = TrainConfig(
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        seed=args.seed,
+        diversity_epochs=min(args.diversity_epochs, args.epochs),
+    )
+    overrides = {"actor_channels": args.actor_channels, "lane_dim": args.lane_dim}
+    meta = train_generator(
+        args.data,
+        args.out,
+        config,
+        overrides,
+        resume=args.resume,
+        progress=not args.quiet,
+        max_train_windows=args.max_train_windows,
+    )
+    print(json.dumps({"checkpoint": str(args.out), "metrics": meta["metrics"]}, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``tae-stress`` (subcommands below)."""
     parser = argparse.ArgumentParser(
@@ -164,6 +190,27 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--out", help="write the fit as JSON here")
     fit.add_argument("--source", help="description of the data, stored in the JSON")
     fit.set_defaults(func=_cmd_fit_headway)
+
+    tg = sub.add_parser(
+        "train-generator",
+        help="train TAE on a dataset (Algorithm 1 of the paper)",
+        description="Train TAE: adversarial, discrimination, semi-supervised and prediction phases per mini-batch "
+        "with the paper's learning rates, then a diversity stage. Writes a safetensors checkpoint with JSON "
+        "metadata; the training state is saved every epoch so --resume continues an interrupted run exactly.",
+    )
+    tg.add_argument("--data", required=True, help="dataset directory (from `tae-stress data synth` or `data import`)")
+    tg.add_argument("--out", required=True, help="checkpoint file to write (.safetensors)")
+    tg.add_argument("--epochs", type=int, default=30, help="epochs (default 30, as the paper)")
+    tg.add_argument("--diversity-epochs", type=int, default=5, help="final epochs with the diversity loss (default 5)")
+    tg.add_argument("--batch-size", type=int, default=32, help="mini-batch size (default 32, as the paper)")
+    tg.add_argument("--seed", type=int, default=0, help="seed of initialization, shuffling and prior samples")
+    tg.add_argument("--actor-channels", type=int, default=32, help="channels of the history CNN (default 32)")
+    tg.add_argument("--lane-dim", type=int, default=32, help="lane-node feature size (default 32)")
+    tg.add_argument("--max-train-windows", type=int, default=None, help="use only the first N training windows")
+    tg.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1), help="torch CPU threads")
+    tg.add_argument("--resume", action="store_true", help="continue an interrupted run with the same settings")
+    tg.add_argument("--quiet", action="store_true", help="no progress output")
+    tg.set_defaults(func=_cmd_train_generator)
     return parser
 
 

@@ -1,0 +1,443 @@
+"""Training of TAE as in Algorithm 1 of the paper, deterministic for a seed and resumable.
+
+Per mini-batch: (1) the adversarial generation loss of eq. (adv-loss), ``mean_i log(1 - D_i(G_i(x)))``, updates the
+encoder G; (2) the discrimination loss of eq. (dis) updates the three discriminators against prior samples;
+(3) the semi-supervised loss of eq. (semi-loss) on the labelled windows of the batch only (cross-entropy on
+intention, squared error on the standardized log headway) updates the feature extractor and G; (4) the smooth-L1
+prediction loss over all 30 steps updates F, G and the decoder R. In the diversity stage (the last
+``diversity_epochs``) the diversity loss of eq. (diversity_loss) over the six behavior-conditioned decodings is added
+to the prediction loss, and the mode classifier learns to pick the candidate closest to the ground truth.
+Each phase has its own Adam optimizer with the paper's learning rates.
+
+Steps (3) and (4) share one forward pass; their gradients are taken separately and applied by their own optimizers.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as fnn
+
+from generators.tae import N_INTENTIONS, TAE, TAEConfig
+
+MODEL_KEYS = ("target_hist", "nbr_hist", "nbr_mask", "lane_nodes", "lane_rel", "lane_mask")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimization settings (the paper's defaults).
+
+    Attributes:
+        epochs: passes over the training split.
+        batch_size: windows per mini-batch.
+        lr_pred, lr_adv, lr_disc, lr_semi: Adam learning rates of the four phases.
+        diversity_epochs: final epochs that add the diversity loss and train the mode classifier.
+        diversity_weight: weight of the diversity loss; diversity_sigma: sigma_d of eq. (diversity_loss) (m^2).
+        seed: seed of initialization, shuffling and prior sampling.
+    """
+
+    epochs: int = 30
+    batch_size: int = 32
+    lr_pred: float = 1e-4
+    lr_adv: float = 1e-5
+    lr_disc: float = 1e-5
+    lr_semi: float = 5e-5
+    diversity_epochs: int = 5
+    diversity_weight: float = 1.0
+    diversity_sigma: float = 100.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.epochs, int) or self.epochs < 1:
+            raise ValueError(f"epochs must be an integer >= 1, got {self.epochs!r}")
+        if not isinstance(self.batch_size, int) or self.batch_size < 2:
+            raise ValueError(f"batch_size must be an integer >= 2, got {self.batch_size!r}")
+        for name in ("lr_pred", "lr_adv", "lr_disc", "lr_semi", "diversity_sigma"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if not 0 <= self.diversity_epochs <= self.epochs:
+            raise ValueError(f"diversity_epochs must be within [0, epochs={self.epochs}], got {self.diversity_epochs}")
+
+
+def init_weights(model: nn.Module, generator: torch.Generator) -> None:
+    """Re-initialize every parameter from ``generator`` (so weights depend on the seed alone)."""
+    with torch.no_grad():
+        for module in model.modules():
+            if isinstance(module, nn.Linear | nn.Conv1d):
+                nn.init.kaiming_uniform_(module.weight, a=math.sqrt(5), generator=generator)
+                if module.bias is not None:
+                    fan_in = module.weight[0].numel()
+                    bound = 1.0 / math.sqrt(fan_in)
+                    nn.init.uniform_(module.bias, -bound, bound, generator=generator)
+
+
+def model_inputs(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The tensors the model reads, in float32 / bool."""
+    out = {k: batch[k] for k in MODEL_KEYS}
+    out["nbr_mask"] = out["nbr_mask"].bool()
+    out["lane_mask"] = out["lane_mask"].bool()
+    return out
+
+
+def _bce(logits: torch.Tensor, real: bool) -> torch.Tensor:
+    target = torch.ones_like(logits) if real else torch.zeros_like(logits)
+    return fnn.binary_cross_entropy_with_logits(logits, target)
+
+
+def sample_priors(cfg: TAEConfig, n: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """Samples of the three latent priors: one-hot intentions [n, 3], u ~ N(0, 1) [n, 1], z_gauss ~ N(0, I)."""
+    probs = torch.tensor(cfg.intention_prior, dtype=torch.float32)
+    classes = torch.multinomial(probs, n, replacement=True, generator=generator)
+    return {
+        "z_int": fnn.one_hot(classes, N_INTENTIONS).float(),
+        "u": torch.randn(n, 1, generator=generator),
+        "z_gauss": torch.randn(n, cfg.gauss_dim, generator=generator),
+    }
+
+
+def behavior_candidates(z: dict[str, torch.Tensor], offset_sigma: float = 1.5) -> tuple[torch.Tensor, torch.Tensor]:
+    """The paper's six behaviors per agent as latent sets: most likely, aggressive, conservative, left, right,
+    forward. Returns (z_int [B, 6, 3], u [B, 6, 1]); z_gauss is kept from the encoding."""
+    b = z["u"].shape[0]
+    most = z["z_int"].argmax(-1)
+    onehot = fnn.one_hot(most, N_INTENTIONS).float()
+    ints = [onehot, onehot, onehot] + [
+        fnn.one_hot(torch.full((b,), k, dtype=torch.long), N_INTENTIONS).float() for k in (1, 2, 0)
+    ]
+    u = z["u"]
+    us = [u, u - offset_sigma, u + offset_sigma, u, u, u]  # lower u = shorter headway = more aggressive
+    return torch.stack(ints, dim=1), torch.stack(us, dim=1)
+
+
+def decode_candidates(model: TAE, z: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Trajectories of the six behaviors of encoded agents (``z`` from ``TAE.forward``): [B, 6, F, 2] (m)."""
+    ints, us = behavior_candidates(z)
+    b, k = ints.shape[:2]
+
+    def rep(t: torch.Tensor) -> torch.Tensor:
+        return t.unsqueeze(1).expand(b, k, *t.shape[1:]).reshape(b * k, *t.shape[1:])
+
+    trajs = model.decode(ints.reshape(b * k, -1), us.reshape(b * k, 1), rep(z["z_gauss"]), rep(z["x"]), rep(z["v0"]))
+    return trajs.reshape(b, k, model.cfg.future_steps, 2)
+
+
+def diversity_loss(trajs: torch.Tensor, sigma_d: float) -> torch.Tensor:
+    """Eq. (diversity_loss): mean over pairs i != j of exp(-D^2(x_i, x_j) / sigma_d); trajs [B, K, F, 2] (m)."""
+    k = trajs.shape[1]
+    flat = trajs.reshape(trajs.shape[0], k, -1)
+    d2 = torch.cdist(flat, flat).pow(2)
+    off = ~torch.eye(k, dtype=torch.bool)
+    return torch.exp(-d2[:, off] / sigma_d).mean()
+
+
+class TAETrainer:
+    """Holds the model, the four optimizers and the random generator; one call of :meth:`step` is one mini-batch."""
+
+    def __init__(self, model: TAE, config: TrainConfig) -> None:
+        self.model = model
+        self.config = config
+        self.generator = torch.Generator().manual_seed(config.seed)
+        init_weights(model, self.generator)
+        enc = [
+            *model.enc_trunk.parameters(),
+            *model.enc_int.parameters(),
+            *model.enc_agg.parameters(),
+            *model.enc_gauss.parameters(),
+        ]
+        feat = list(model.features.parameters())
+        dec = [*model.decoder.parameters(), *(model.dec_context.parameters() if model.dec_context else [])]
+        disc = [*model.disc_int.parameters(), *model.disc_agg.parameters(), *model.disc_gauss.parameters()]
+        self.pred_params = feat + enc + dec + list(model.mode_classifier.parameters())
+        self.semi_params = feat + enc
+        self.opt_pred = torch.optim.Adam(self.pred_params, lr=config.lr_pred)
+        self.opt_adv = torch.optim.Adam(enc, lr=config.lr_adv)
+        self.opt_disc = torch.optim.Adam(disc, lr=config.lr_disc)
+        self.opt_semi = torch.optim.Adam(self.semi_params, lr=config.lr_semi)
+        self.optimizers = {"pred": self.opt_pred, "adv": self.opt_adv, "disc": self.opt_disc, "semi": self.opt_semi}
+
+    def _discriminate(self, z_int, u, z_gauss):
+        m = self.model
+        return m.disc_int(z_int), m.disc_agg(u), m.disc_gauss(z_gauss)
+
+    def step(self, batch: dict[str, torch.Tensor], diversity: bool = False) -> dict[str, float]:
+        """One mini-batch of Algorithm 1; returns the losses."""
+        m, cfg = self.model, self.config
+        m.train()
+        inputs = model_inputs(batch)
+        fut = batch["target_fut"]
+        n = fut.shape[0]
+        # (1) adversarial generation loss -> G (features fixed)
+        with torch.no_grad():
+            x_fixed = m.features(inputs)
+        z = m.encode_features(x_fixed)
+        d_fake = self._discriminate(z["z_int"], z["u"], z["z_gauss"])
+        loss_adv = torch.stack([-fnn.softplus(d).mean() for d in d_fake]).mean()  # log(1 - sigmoid(d))
+        self.opt_adv.zero_grad(set_to_none=True)
+        loss_adv.backward()
+        self.opt_adv.step()
+        # (2) discrimination loss -> D_i
+        prior = sample_priors(m.cfg, n, self.generator)
+        with torch.no_grad():
+            z = m.encode_features(x_fixed)
+        d_real = self._discriminate(prior["z_int"], prior["u"], prior["z_gauss"])
+        d_fake = self._discriminate(z["z_int"], z["u"], z["z_gauss"])
+        loss_disc = torch.stack([_bce(r, True) + _bce(f, False) for r, f in zip(d_real, d_fake, strict=True)]).mean()
+        self.opt_disc.zero_grad(set_to_none=True)
+        loss_disc.backward()
+        self.opt_disc.step()
+        # (3) semi-supervised loss on labelled windows and (4) prediction loss, one forward pass
+        out = m(inputs)
+        int_label = batch["intention_label"].long()
+        has_int = int_label >= 0
+        hw = batch["headway_label"]
+        has_hw = torch.isfinite(hw)
+        loss_semi = out["u"].sum() * 0.0
+        if has_int.any():
+            loss_semi = loss_semi + fnn.cross_entropy(out["int_logits"][has_int], int_label[has_int])
+        if has_hw.any():
+            u_label = (torch.log(hw[has_hw].clamp(min=1e-3)) - m.cfg.agg_mu) / m.cfg.agg_sigma
+            loss_semi = loss_semi + fnn.mse_loss(out["u"][has_hw, 0], u_label)
+        loss_pred = fnn.smooth_l1_loss(out["traj"], fut)
+        loss_div = torch.zeros(())
+        loss_cls = torch.zeros(())
+        if diversity:
+            cands = decode_candidates(m, out)
+            loss_div = diversity_loss(cands, cfg.diversity_sigma)
+            ints, us = behavior_candidates(out)
+            lat = torch.cat([ints, us, out["z_gauss"].unsqueeze(1).expand(-1, ints.shape[1], -1)], dim=-1)
+            scores = m.mode_scores(out["x"].detach(), cands.detach(), lat.detach())
+            best = (cands.detach() - fut.unsqueeze(1)).norm(dim=-1).mean(-1).argmin(-1)
+            loss_cls = fnn.cross_entropy(scores, best)
+        semi_grads = torch.autograd.grad(loss_semi, self.semi_params, retain_graph=True, allow_unused=True)
+        self.opt_pred.zero_grad(set_to_none=True)
+        (loss_pred + cfg.diversity_weight * loss_div + loss_cls).backward()
+        pred_grads = [p.grad for p in self.pred_params]
+        self.opt_pred.step()
+        self.opt_semi.zero_grad(set_to_none=True)
+        for p, g in zip(self.semi_params, semi_grads, strict=True):
+            p.grad = g
+        self.opt_semi.step()
+        del pred_grads
+        losses = {
+            "adv": loss_adv,
+            "disc": loss_disc,
+            "semi": loss_semi,
+            "pred": loss_pred,
+            "div": loss_div,
+            "cls": loss_cls,
+        }
+        return {k: float(v.detach()) for k, v in losses.items()}
+
+    # --- resumable state ------------------------------------------------------------------------------------
+    def state_tensors(self) -> dict[str, torch.Tensor]:
+        """Model weights, optimizer moments and the generator state as a flat dict of tensors (for safetensors)."""
+        out = {f"model.{k}": v.detach().clone() for k, v in self.model.state_dict().items()}
+        for name, opt in self.optimizers.items():
+            for i, state in opt.state_dict()["state"].items():
+                for key, value in state.items():
+                    out[f"opt.{name}.{i}.{key}"] = torch.as_tensor(value).clone()
+        out["generator"] = self.generator.get_state()
+        return out
+
+    def load_state_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
+        """Inverse of :meth:`state_tensors`."""
+        self.model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+        for name, opt in self.optimizers.items():
+            sd = opt.state_dict()
+            state: dict[int, dict] = {}
+            prefix = f"opt.{name}."
+            for key, value in tensors.items():
+                if key.startswith(prefix):
+                    i, field = key[len(prefix) :].split(".", 1)
+                    state.setdefault(int(i), {})[field] = value
+            sd["state"] = state
+            opt.load_state_dict(sd)
+        self.generator.set_state(tensors["generator"])
+
+
+def prior_from_labels(headway_labels: np.ndarray, intention_labels: np.ndarray) -> dict:
+    """Log-normal (mu, sigma of ln s) of the labelled headways and the intention class frequencies."""
+    h = headway_labels[np.isfinite(headway_labels) & (headway_labels > 0)].astype(np.float64)
+    if h.size < 10:
+        raise ValueError(f"need at least 10 headway labels to fit the aggressiveness prior, got {h.size}")
+    logs = np.log(h)
+    counts = np.array([(intention_labels == k).sum() for k in range(N_INTENTIONS)], dtype=np.float64) + 1.0
+    return {
+        "agg_mu": float(logs.mean()),
+        "agg_sigma": float(logs.std()),
+        "intention_prior": tuple(float(c) for c in counts / counts.sum()),
+    }
+
+
+def config_json(cfg) -> str:
+    """Stable JSON of a dataclass config."""
+    return json.dumps(asdict(cfg), sort_keys=True)
+
+
+def train_path_state(out: Path) -> Path:
+    """Where the resumable training state of checkpoint ``out`` lives."""
+    return out.with_name(out.name + ".train-state.safetensors")
+
+
+def _to_tensors(arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    keys = (*MODEL_KEYS, "target_fut", "intention_label", "headway_label")
+    return {k: torch.from_numpy(np.ascontiguousarray(arrays[k])) for k in keys}
+
+
+@torch.no_grad()
+def evaluate_losses(model: TAE, data: dict[str, torch.Tensor], batch_size: int = 512) -> dict[str, float]:
+    """Most-likely ADE / FDE (m), intention accuracy and headway MSE (s^2) over labelled windows of ``data``."""
+    model.eval()
+    n = data["target_fut"].shape[0]
+    ade = fde = 0.0
+    correct = n_int = 0
+    se = 0.0
+    n_hw = 0
+    for s in range(0, n, batch_size):
+        b = {k: v[s : s + batch_size] for k, v in data.items()}
+        out = model(model_inputs(b))
+        err = (out["traj"] - b["target_fut"]).norm(dim=-1)
+        ade += float(err.mean(-1).sum())
+        fde += float(err[:, -1].sum())
+        lab = b["intention_label"].long()
+        has = lab >= 0
+        correct += int((out["int_logits"].argmax(-1)[has] == lab[has]).sum())
+        n_int += int(has.sum())
+        hw = b["headway_label"]
+        ok = torch.isfinite(hw)
+        se += float(((out["tau"][ok, 0] - hw[ok]) ** 2).sum())
+        n_hw += int(ok.sum())
+    return {
+        "ade_m": ade / n,
+        "fde_m": fde / n,
+        "intention_accuracy": correct / max(n_int, 1),
+        "headway_mse_s2": se / max(n_hw, 1),
+    }
+
+
+def train_generator(
+    data_dir: str | Path,
+    out: str | Path,
+    train_config: TrainConfig,
+    model_overrides: dict | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    max_train_windows: int | None = None,
+) -> dict:
+    """Train TAE on a dataset directory and write the checkpoint ``out``; returns its metadata.
+
+    After every epoch the full training state (weights, optimizer moments, random state, loss log) is written
+    atomically next to ``out``; ``resume=True`` continues from it and gives the same weights as an uninterrupted run.
+
+    Args:
+        data_dir: dataset made by ``tae-stress data synth`` / ``data import``.
+        out: checkpoint path (``.safetensors``).
+        train_config: optimization settings.
+        model_overrides: TAEConfig fields to change (the prior is always fitted on the training labels).
+        resume: continue an interrupted run of the same settings.
+        progress: show a progress bar.
+        max_train_windows: use only the first N training windows (for quick runs).
+    """
+    from safetensors.torch import load_file, save_file
+    from tqdm import tqdm
+
+    from generators import dataset as ds
+    from generators.checkpoint import save_checkpoint
+
+    out = Path(out)
+    data_dir = Path(data_dir)
+    manifest_hash = ds.file_sha256(data_dir / ds.MANIFEST_NAME) if (data_dir / ds.MANIFEST_NAME).is_file() else None
+    train_np = ds.load_split(data_dir, "train")
+    if max_train_windows:
+        train_np = {k: v[:max_train_windows] for k, v in train_np.items()}
+    try:
+        val = _to_tensors(ds.load_split(data_dir, "val"))
+    except ValueError:
+        val = None
+    prior = prior_from_labels(train_np["headway_label"], train_np["intention_label"])
+    cfg = TAEConfig.from_dict({**(model_overrides or {}), **prior})
+    train = _to_tensors(train_np)
+    model = TAE(cfg)
+    trainer = TAETrainer(model, train_config)
+    state_path = train_path_state(out)
+    run_id = {
+        "train_config": asdict(train_config),
+        "model_config": cfg.to_dict(),
+        "dataset_manifest_sha256": manifest_hash,
+        "max_train_windows": max_train_windows,
+    }
+    log: list[dict] = []
+    start_epoch = 0
+    if resume and state_path.is_file():
+        from safetensors import safe_open
+
+        with safe_open(str(state_path), framework="pt") as fh:
+            meta = json.loads(fh.metadata()["state"])
+        if meta["run"] != run_id:
+            raise ValueError(
+                f"--resume: {state_path} was made with other settings or data; rerun with the original "
+                "settings or delete it"
+            )
+        trainer.load_state_tensors(load_file(str(state_path)))
+        log = meta["log"]
+        start_epoch = meta["epoch"] + 1
+    elif not resume and state_path.exists():
+        raise ValueError(f"{state_path} exists from an earlier run; pass --resume to continue it or delete it")
+    n = train["target_fut"].shape[0]
+    bs = train_config.batch_size
+    steps = n // bs
+    if steps < 1:
+        raise ValueError(f"the training split has {n} windows, fewer than one batch of {bs}")
+    for epoch in range(start_epoch, train_config.epochs):
+        diversity = epoch >= train_config.epochs - train_config.diversity_epochs
+        order = torch.randperm(n, generator=trainer.generator)
+        sums: dict[str, float] = {}
+        bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{train_config.epochs}", disable=not progress, leave=False)
+        for i in bar:
+            idx = order[i * bs : (i + 1) * bs]
+            losses = trainer.step({k: v[idx] for k, v in train.items()}, diversity=diversity)
+            for k, v in losses.items():
+                sums[k] = sums.get(k, 0.0) + v
+            if i % 20 == 0:
+                bar.set_postfix(pred=f"{losses['pred']:.3f}", semi=f"{losses['semi']:.3f}")
+        entry = {"epoch": epoch + 1, "diversity_stage": diversity, **{k: v / steps for k, v in sums.items()}}
+        if val is not None:
+            entry["val"] = evaluate_losses(model, val)
+        log.append(entry)
+        if progress:
+            vtxt = f" val ADE {entry['val']['ade_m']:.2f} m" if val is not None else ""
+            print(
+                f"epoch {epoch + 1}: pred {entry['pred']:.4f} semi {entry['semi']:.4f} adv {entry['adv']:.4f} "
+                f"disc {entry['disc']:.4f}{vtxt}",
+                flush=True,
+            )
+        tmp = state_path.with_name(state_path.name + ".tmp")
+        save_file(
+            trainer.state_tensors(),
+            str(tmp),
+            metadata={"state": json.dumps({"run": run_id, "epoch": epoch, "log": log})},
+        )
+        tmp.replace(state_path)
+    metadata = {
+        "dataset_manifest_sha256": manifest_hash,
+        "dataset": str(data_dir),
+        "prior": {"agg_mu": cfg.agg_mu, "agg_sigma": cfg.agg_sigma, "intention_prior": list(cfg.intention_prior)},
+        "train_config": asdict(train_config),
+        "metrics": log[-1].get("val", {}) if log else {},
+        "log": log,
+        "package_version": _package_version(),
+    }
+    save_checkpoint(model, out, metadata)
+    return metadata
+
+
+def _package_version() -> str:
+    from tae_env import __version__
+
+    return __version__

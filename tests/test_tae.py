@@ -1,0 +1,166 @@
+"""TAE model, training phases and checkpoints on a small model and tiny data (seconds)."""
+
+from __future__ import annotations
+
+import pickle
+
+import pytest
+import torch
+
+from generators import dataset as ds
+from generators.checkpoint import load_checkpoint, read_metadata, save_checkpoint
+from generators.tae import TAE, TAEConfig
+from generators.training import (
+    TAETrainer,
+    TrainConfig,
+    decode_candidates,
+    prior_from_labels,
+    train_generator,
+    train_path_state,
+)
+
+SMALL = dict(feature_dim=32, actor_channels=16, lane_dim=16, decoder_hidden=32)
+
+
+@pytest.fixture(scope="module")
+def batch(tiny_dataset):
+    root, _ = tiny_dataset
+    arrays = ds.load_split(root, "train")
+    prior = prior_from_labels(arrays["headway_label"], arrays["intention_label"])
+    return {k: torch.from_numpy(v[:32]) for k, v in arrays.items()}, prior
+
+
+def _model(prior, **kw) -> TAE:
+    return TAE(TAEConfig(**SMALL, **prior, **kw))
+
+
+def test_shapes_and_dtypes(batch):
+    b, prior = batch
+    model = _model(prior)
+    out = model(b)
+    assert out["x"].shape == (32, 32)
+    assert out["z_int"].shape == (32, 3) and torch.allclose(out["z_int"].sum(-1), torch.ones(32))
+    assert out["u"].shape == (32, 1) and out["tau"].shape == (32, 1) and bool((out["tau"] > 0).all())
+    assert out["z_gauss"].shape == (32, 6)
+    assert out["traj"].shape == (32, 30, 2) and out["traj"].dtype == torch.float32
+    cands = decode_candidates(model, out)
+    assert cands.shape == (32, 6, 30, 2)
+
+
+def test_every_loss_decreases_on_a_fixed_batch(batch):
+    b, prior = batch
+    model = _model(prior)
+    trainer = TAETrainer(model, TrainConfig(seed=0, lr_pred=1e-3, lr_semi=1e-3, lr_adv=1e-3, lr_disc=1e-3))
+    first = trainer.step(b, diversity=True)
+    for _ in range(40):
+        last = trainer.step(b, diversity=True)
+    assert last["pred"] < first["pred"]
+    assert last["semi"] < first["semi"]
+    assert last["cls"] < first["cls"]
+    # the diversity loss is minimized (trajectories pushed apart)
+    assert last["div"] < first["div"]
+    # adversarial game: the discriminator gets better at first when trained alone
+    disc_only = TAETrainer(_model(prior), TrainConfig(seed=1, lr_disc=1e-2, lr_adv=1e-12))
+    d0 = disc_only.step(b)["disc"]
+    for _ in range(30):
+        d1 = disc_only.step(b)["disc"]
+    assert d1 < d0
+    # and the encoder, trained against a fixed discriminator, lowers its adversarial loss
+    adv_only = TAETrainer(_model(prior), TrainConfig(seed=2, lr_adv=1e-2, lr_disc=1e-12))
+    a0 = adv_only.step(b)["adv"]
+    for _ in range(30):
+        a1 = adv_only.step(b)["adv"]
+    assert a1 < a0
+
+
+def test_same_seed_same_weights(batch):
+    b, prior = batch
+    weights = []
+    for seed in (0, 0, 1):
+        model = _model(prior)
+        trainer = TAETrainer(model, TrainConfig(seed=seed))
+        for _ in range(3):
+            trainer.step(b, diversity=True)
+        weights.append(torch.cat([p.detach().flatten() for p in model.parameters()]))
+    assert torch.equal(weights[0], weights[1])
+    assert not torch.equal(weights[0], weights[2])
+
+
+def test_checkpoint_round_trip_is_exact(tmp_path, batch):
+    b, prior = batch
+    model = _model(prior)
+    TAETrainer(model, TrainConfig(seed=0)).step(b)
+    model.eval()
+    path = save_checkpoint(model, tmp_path / "tae.safetensors", {"metrics": {"ade_m": 1.0}})
+    loaded, meta = load_checkpoint(path)
+    assert meta["metrics"] == {"ade_m": 1.0} and meta["config"]["agg_mu"] == pytest.approx(prior["agg_mu"])
+    for (k1, v1), (k2, v2) in zip(model.state_dict().items(), loaded.state_dict().items(), strict=True):
+        assert k1 == k2 and torch.equal(v1, v2)
+    with torch.no_grad():
+        assert torch.equal(model(b)["traj"], loaded(b)["traj"])
+
+
+def test_bad_checkpoints_fail_clearly(tmp_path, batch):
+    _, prior = batch
+    model = _model(prior)
+    with pytest.raises(ValueError, match="does not exist"):
+        read_metadata(tmp_path / "none.safetensors")
+    pkl = tmp_path / "model.pt"
+    pkl.write_bytes(pickle.dumps({"weights": [1, 2, 3]}))
+    with pytest.raises(ValueError, match="pickle"):
+        load_checkpoint(pkl)
+    torch.save(model.state_dict(), tmp_path / "torch.pt")
+    with pytest.raises(ValueError, match="pickle"):
+        load_checkpoint(tmp_path / "torch.pt")
+    good = save_checkpoint(model, tmp_path / "good.safetensors")
+    trunc = tmp_path / "trunc.safetensors"
+    trunc.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    with pytest.raises(ValueError, match="truncated"):
+        load_checkpoint(trunc)
+    from safetensors.torch import save_file
+
+    save_file({"w": torch.zeros(2)}, str(tmp_path / "foreign.safetensors"))
+    with pytest.raises(ValueError, match="not a TAE checkpoint"):
+        load_checkpoint(tmp_path / "foreign.safetensors")
+
+
+def test_train_generator_resumes_to_identical_weights(tmp_path, tiny_dataset, monkeypatch):
+    root, _ = tiny_dataset
+    cfg = TrainConfig(epochs=2, batch_size=16, diversity_epochs=1, seed=0)
+    full = tmp_path / "full.safetensors"
+    train_generator(root, full, cfg, SMALL, progress=False, max_train_windows=64)
+    # kill a second run in the middle of epoch 2 (4 steps per epoch)
+    resumed = tmp_path / "resumed.safetensors"
+    original = TAETrainer.step
+    calls = {"n": 0}
+
+    def dying_step(self, batch, diversity=False):
+        calls["n"] += 1
+        if calls["n"] == 6:
+            raise KeyboardInterrupt
+        return original(self, batch, diversity)
+
+    monkeypatch.setattr(TAETrainer, "step", dying_step)
+    with pytest.raises(KeyboardInterrupt):
+        train_generator(root, resumed, cfg, SMALL, progress=False, max_train_windows=64)
+    monkeypatch.setattr(TAETrainer, "step", original)
+    assert train_path_state(resumed).is_file() and not resumed.exists()
+    with pytest.raises(ValueError, match="--resume"):
+        train_generator(root, resumed, cfg, SMALL, progress=False, max_train_windows=64)
+    with pytest.raises(ValueError, match="other settings"):
+        train_generator(
+            root,
+            resumed,
+            TrainConfig(epochs=3, batch_size=16, diversity_epochs=1, seed=0),
+            SMALL,
+            resume=True,
+            progress=False,
+            max_train_windows=64,
+        )
+    meta = train_generator(root, resumed, cfg, SMALL, resume=True, progress=False, max_train_windows=64)
+    assert [e["epoch"] for e in meta["log"]] == [1, 2]
+    a, meta_a = load_checkpoint(full)
+    b, meta_b = load_checkpoint(resumed)
+    assert meta_a["log"] == meta_b["log"]
+    for v1, v2 in zip(a.state_dict().values(), b.state_dict().values(), strict=True):
+        assert torch.equal(v1, v2)
