@@ -3,18 +3,24 @@
 Pipeline for a batch of B agents (shapes in brackets):
 
 - **Feature extractor F** in the spirit of LaneGCN: a 1-D dilated CNN over each actor's 20-step history (target and
-  up to K neighbours share it), a lane-graph encoder over the lane segments (message passing along predecessor,
-  successor, left and right relations), actor-map attention (the target attends to lane segments) and actor-actor
-  attention (the target attends to neighbours): x [B, 128].
+  neighbours share it; each history is expressed relative to the actor's own present position), a lane-graph
+  encoder over the lane segments (message passing along predecessor, successor, left and right relations),
+  actor-map attention (the target attends to lane segments) and actor-actor attention (the target attends to its
+  neighbours), both keyed by relative positions, plus the leader's gap and closing speed: x [B, 128].
 - **Multi-head encoder G**: three latent groups, ``z_int`` [B, 3] (intention probabilities keep/left/right,
   categorical prior), ``z_agg`` [B, 1] (time headway tau in s, log-normal prior LN(mu, sigma) fitted on the data's
   headway labels; the network works with the standard score u = (ln tau - mu) / sigma) and ``z_gauss`` [B, 6]
   (standard normal prior).
 - **Discriminators D_int, D_agg, D_gauss**: one per latent group, against samples of its prior.
-- **Decoder R**: three fully-connected layers from the concatenated latents (plus, if ``decoder_context_dim`` > 0,
-  a low-dimensional projection of x) to a 30-step future [B, 30, 2] (m, relative to the present position). With
-  ``residual_cv`` the decoder outputs the deviation from a constant-velocity extrapolation of the present velocity.
+- **Decoder R**: three fully-connected layers from the latents (and a 16-d projection of x) to the 30-step future
+  [B, 30, 2] (m, relative to the present position), as the deviation from a car-following rollout: the longitudinal
+  base motion follows an optimal-velocity law behind the leader whose steady-state time headway is tau itself
+  (:func:`car_following_rollout`), so the aggressiveness latent means what its label means and acts monotonically
+  (a shorter tau closes the gap). The fully-connected layers do not see tau.
 - **Mode classifier**: scores the behavior-conditioned candidate trajectories for multi-modal prediction.
+
+``variant="vanilla"`` is the baseline adversarial autoencoder: the same feature extractor and decoder layers, a
+single 10-d Gaussian latent, no semi-supervision and no car-following layer.
 
 The user's aggressiveness score is -u (higher = more aggressive, in prior-sigma units).
 """
@@ -30,6 +36,11 @@ from torch.nn import functional as fnn
 N_INTENTIONS = 3
 POS_SCALE_M = 50.0
 SPEED_SCALE_MPS = 30.0
+DT_S = 0.1
+VARIANTS = ("tae", "vanilla")
+#: A neighbour counts as the leader if it is ahead and within this lateral distance (m) at the present frame.
+LEADER_LATERAL_M = 1.8
+NO_LEADER_GAP_M = 1000.0
 
 
 @dataclass(frozen=True)
@@ -37,27 +48,27 @@ class TAEConfig:
     """Network sizes and the fitted aggressiveness prior.
 
     Attributes:
+        variant: ``"tae"`` or ``"vanilla"`` (single Gaussian latent baseline).
         feature_dim: size of the per-agent context feature x (the paper: 128).
         actor_channels: channels of the history CNN.
         lane_dim: size of lane-node features.
         lane_layers: rounds of lane-graph message passing.
-        gauss_dim: size of the remaining latent z_gauss (the paper: 6).
+        gauss_dim: size of the remaining latent z_gauss (the paper: 6; the vanilla AAE uses gauss_dim + 4).
         decoder_hidden: width of the decoder's hidden layers.
         decoder_context_dim: size of the projection of x the decoder also sees (0 = latents only).
-        residual_cv: decode the deviation from constant-velocity motion instead of absolute positions.
         future_steps, history_steps: trajectory lengths at 10 Hz.
         agg_mu, agg_sigma: log-normal prior of the time headway (mean and std of ln tau, tau in s).
         intention_prior: class frequencies of keep, left, right (the categorical prior).
     """
 
+    variant: str = "tae"
     feature_dim: int = 128
-    actor_channels: int = 64
-    lane_dim: int = 64
+    actor_channels: int = 32
+    lane_dim: int = 32
     lane_layers: int = 2
     gauss_dim: int = 6
     decoder_hidden: int = 128
-    decoder_context_dim: int = 0
-    residual_cv: bool = True
+    decoder_context_dim: int = 16
     future_steps: int = 30
     history_steps: int = 20
     agg_mu: float = 1.0
@@ -65,6 +76,8 @@ class TAEConfig:
     intention_prior: tuple[float, float, float] = (0.9, 0.05, 0.05)
 
     def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
         for name in (
             "feature_dim",
             "actor_channels",
@@ -77,6 +90,8 @@ class TAEConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if self.actor_channels % 2:
+            raise ValueError(f"actor_channels must be even, got {self.actor_channels}")
         if self.decoder_context_dim < 0:
             raise ValueError(f"decoder_context_dim must be >= 0, got {self.decoder_context_dim!r}")
         if not self.agg_sigma > 0:
@@ -85,6 +100,11 @@ class TAEConfig:
         if len(prior) != N_INTENTIONS or min(prior) <= 0:
             raise ValueError(f"intention_prior must be 3 positive frequencies, got {self.intention_prior!r}")
         object.__setattr__(self, "intention_prior", prior)
+
+    @property
+    def latent_dim(self) -> int:
+        """Total latent size (10 for the paper's sizes, both variants)."""
+        return N_INTENTIONS + 1 + self.gauss_dim
 
     def to_dict(self) -> dict:
         """Plain-JSON form."""
@@ -105,21 +125,16 @@ class TAEConfig:
 
 
 def actor_inputs(hist: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """[..., H, 5] states and [..., H] mask -> [..., 7, H] normalized CNN input (x, y, vx, vy, cos, sin, mask)."""
+    """[..., H, 5] states and [..., H] mask -> [..., 7, H] CNN input relative to the actor's present position.
+
+    Channels: x, y (relative to the last step, / 50 m), vx, vy (/ 30 m/s), cos and sin of heading, mask.
+    """
     m = mask.to(hist.dtype).unsqueeze(-1)
-    feats = (
-        torch.cat(
-            [
-                hist[..., :2] / POS_SCALE_M,
-                hist[..., 2:4] / SPEED_SCALE_MPS,
-                torch.cos(hist[..., 4:5]),
-                torch.sin(hist[..., 4:5]),
-            ],
-            dim=-1,
-        )
-        * m
+    rel = (hist[..., :2] - hist[..., -1:, :2]) / POS_SCALE_M
+    feats = torch.cat(
+        [rel, hist[..., 2:4] / SPEED_SCALE_MPS, torch.cos(hist[..., 4:5]), torch.sin(hist[..., 4:5])], dim=-1
     )
-    return torch.cat([feats, m], dim=-1).transpose(-1, -2)
+    return torch.cat([feats * m, m], dim=-1).transpose(-1, -2)
 
 
 class ActorNet(nn.Module):
@@ -145,25 +160,30 @@ class ActorNet(nn.Module):
 
 
 class LaneGraphNet(nn.Module):
-    """Lane-segment encoder with message passing along predecessor / successor / left / right relations."""
+    """Lane-segment encoder with message passing along predecessor / successor / left / right relations.
+
+    Node inputs are translation-invariant (direction, width, which relations exist), so a scene's lane graph is
+    encoded once for all agents.
+    """
 
     def __init__(self, dim: int, layers: int) -> None:
         super().__init__()
-        self.inp = nn.Sequential(nn.Linear(5, dim), nn.ReLU(), nn.Linear(dim, dim))
+        self.inp = nn.Sequential(nn.Linear(7, dim), nn.ReLU(), nn.Linear(dim, dim))
         self.self_w = nn.ModuleList([nn.Linear(dim, dim) for _ in range(layers)])
         self.rel_w = nn.ModuleList([nn.Linear(4 * dim, dim, bias=False) for _ in range(layers)])
         self.norms = nn.ModuleList([nn.LayerNorm(dim) for _ in range(layers)])
 
     def forward(self, nodes: torch.Tensor, rel: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """nodes [B, M, 5], rel [B, M, 4] (-1 = none), mask [B, M] -> [B, M, D]."""
-        feats = torch.cat([nodes[..., :2] / POS_SCALE_M, nodes[..., 2:4], nodes[..., 4:5] / 4.0], dim=-1)
+        rel = rel.long()
+        has = rel >= 0
+        feats = torch.cat([nodes[..., 2:4], nodes[..., 4:5] / 4.0, has.to(nodes.dtype)], dim=-1)
         h = self.inp(feats) * mask.unsqueeze(-1)
         b, m, d = h.shape
-        rel = rel.long()
-        has = (rel >= 0).unsqueeze(-1)  # [B, M, 4, 1]
         idx = rel.clamp(min=0).reshape(b, m * 4, 1).expand(b, m * 4, d)
+        has_f = has.unsqueeze(-1)
         for self_w, rel_w, norm in zip(self.self_w, self.rel_w, self.norms, strict=True):
-            gathered = torch.gather(h, 1, idx).reshape(b, m, 4, d) * has
+            gathered = torch.gather(h, 1, idx).reshape(b, m, 4, d) * has_f
             h = fnn.relu(norm(self_w(h) + rel_w(gathered.reshape(b, m, 4 * d)))) + h
             h = h * mask.unsqueeze(-1)
         return h
@@ -191,6 +211,36 @@ class Attention(nn.Module):
         return (torch.softmax(logits, dim=1).unsqueeze(-1) * v).sum(1)
 
 
+def leader_state(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The leader of each target from its neighbours at the present frame.
+
+    Returns ``gap`` [B] front-to-front distance (m; ``NO_LEADER_GAP_M`` without a leader), ``speed`` [B] leader
+    speed along x (m/s), ``has`` [B] bool, and ``v0`` [B, 2] the target's present velocity (m/s).
+    """
+    nbr = batch["nbr_hist"][:, :, -1]  # [B, K, 5]
+    present = batch["nbr_mask"][:, :, -1].bool()
+    dx, dy = nbr[..., 0], nbr[..., 1]
+    ahead = present & (dx > 0) & (dy.abs() < LEADER_LATERAL_M)
+    dist = torch.where(ahead, dx, torch.full_like(dx, float("inf")))
+    best = dist.argmin(dim=1)
+    rows = torch.arange(dx.shape[0])
+    has = ahead[rows, best]
+    lead_len = batch["nbr_size"][rows, best, 0] if "nbr_size" in batch else torch.full_like(dx[:, 0], 4.7)
+    own_len = batch["target_size"][:, 0] if "target_size" in batch else torch.full_like(dx[:, 0], 4.7)
+    gap = dx[rows, best] + 0.5 * (lead_len - own_len)
+    gap = torch.where(has, gap, torch.full_like(gap, NO_LEADER_GAP_M))
+    speed = torch.where(has, nbr[rows, best, 2], torch.zeros_like(gap))
+    return {"gap": gap, "speed": speed, "has": has, "v0": batch["target_hist"][:, -1, 2:4]}
+
+
+def leader_features(lead: dict[str, torch.Tensor]) -> torch.Tensor:
+    """[B, 3]: has leader, time headway to it (/ 10 s, clipped), closing speed (/ 10 m/s)."""
+    v = lead["v0"][:, 0].clamp(min=0.5)
+    hw = torch.where(lead["has"], lead["gap"] / v, torch.full_like(v, 10.0)).clamp(max=10.0) / 10.0
+    closing = torch.where(lead["has"], lead["v0"][:, 0] - lead["speed"], torch.zeros_like(v)) / 10.0
+    return torch.stack([lead["has"].to(v.dtype), hw, closing], dim=-1)
+
+
 class FeatureExtractor(nn.Module):
     """Context feature x [B, feature_dim] of each target agent from its history, neighbours and lane graph."""
 
@@ -202,10 +252,27 @@ class FeatureExtractor(nn.Module):
         self.actor_map = Attention(c, cfg.lane_dim, c)
         self.actor_actor = Attention(c, c, c)
         self.fuse = nn.Sequential(
-            nn.Linear(3 * c, cfg.feature_dim), nn.ReLU(), nn.Linear(cfg.feature_dim, cfg.feature_dim)
+            nn.Linear(3 * c + 3, cfg.feature_dim), nn.ReLU(), nn.Linear(cfg.feature_dim, cfg.feature_dim)
         )
 
-    def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    def combine(
+        self,
+        target: torch.Tensor,
+        nbr_feats: torch.Tensor,
+        nbr_pos: torch.Tensor,
+        nbr_ok: torch.Tensor,
+        lane_feats: torch.Tensor,
+        lane_pos: torch.Tensor,
+        lane_ok: torch.Tensor,
+        lead: dict[str, torch.Tensor],
+    ) -> torch.Tensor:
+        """Attention and fusion from encoded actors / lanes gathered per target -> x [B, D]."""
+        map_ctx = self.actor_map(target, lane_feats, lane_pos, lane_ok)
+        actor_ctx = self.actor_actor(target, nbr_feats, nbr_pos, nbr_ok)
+        return self.fuse(torch.cat([target, map_ctx, actor_ctx, leader_features(lead)], dim=-1))
+
+    def forward(self, batch: dict[str, torch.Tensor], lead: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+        """Per-window path: batch tensors of the dataset format -> x [B, D]."""
         hist = batch["target_hist"]
         b = hist.shape[0]
         nbr = batch["nbr_hist"]
@@ -214,13 +281,19 @@ class FeatureExtractor(nn.Module):
         states = torch.cat([hist.unsqueeze(1), nbr], dim=1)  # [B, 1+K, H, 5]
         masks = torch.cat([torch.ones_like(nbr_mask[:, :1]), nbr_mask], dim=1)
         feats = self.actor(actor_inputs(states, masks).reshape(b * (1 + k), 7, -1)).reshape(b, 1 + k, -1)
-        target = feats[:, 0]
         lane_mask = batch["lane_mask"].bool()
         lanes = self.lanes(batch["lane_nodes"], batch["lane_rel"], lane_mask)
-        map_ctx = self.actor_map(target, lanes, batch["lane_nodes"][..., :2], lane_mask)
-        present = nbr_mask[..., -1]
-        actor_ctx = self.actor_actor(target, feats[:, 1:], nbr[:, :, -1, :2], present)
-        return self.fuse(torch.cat([target, map_ctx, actor_ctx], dim=-1))
+        lead = lead if lead is not None else leader_state(batch)
+        return self.combine(
+            feats[:, 0],
+            feats[:, 1:],
+            nbr[:, :, -1, :2],
+            nbr_mask[..., -1],
+            lanes,
+            batch["lane_nodes"][..., :2],
+            lane_mask,
+            lead,
+        )
 
 
 def _mlp(sizes: list[int]) -> nn.Sequential:
@@ -232,6 +305,39 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def car_following_rollout(
+    v_now: torch.Tensor,
+    gap_now: torch.Tensor,
+    lead_speed: torch.Tensor,
+    tau: torch.Tensor,
+    v_desired: torch.Tensor,
+    relax_s: torch.Tensor,
+    steps: int,
+    min_gap_m: float = 7.0,
+) -> torch.Tensor:
+    """Longitudinal positions [B, steps] (m from now) of a follower under an optimal-velocity car-following law.
+
+    The follower relaxes within ``relax_s`` seconds toward ``min(v_desired, (gap - min_gap_m) / tau + ...)``: the
+    speed at which its front-to-front distance ``gap`` would be ``v * tau``, so steady following has exactly the time
+    headway ``tau`` (s) of the aggressiveness latent, and a shorter ``tau`` never gives less progress. The leader
+    keeps its speed. All inputs are [B] (m, m/s, s); differentiable.
+    """
+    x = torch.zeros_like(v_now)
+    v = v_now.clamp(min=0.0)
+    gap = gap_now
+    out = []
+    for _ in range(steps):
+        v_opt = torch.minimum(v_desired, (gap - min_gap_m).clamp(min=0.0) / tau + min_gap_m / tau.clamp(min=0.5))
+        acc = ((v_opt - v) / relax_s).clamp(min=-8.0, max=3.0)
+        v_next = (v + acc * DT_S).clamp(min=0.0)
+        step = 0.5 * (v + v_next) * DT_S
+        x = x + step
+        gap = gap + lead_speed * DT_S - step
+        v = v_next
+        out.append(x)
+    return torch.stack(out, dim=1)
+
+
 class TAE(nn.Module):
     """The full model: feature extractor, multi-head encoder, three discriminators, decoder and mode classifier."""
 
@@ -241,65 +347,87 @@ class TAE(nn.Module):
         d = cfg.feature_dim
         self.features = FeatureExtractor(cfg)
         self.enc_trunk = _mlp([d, d, d])
-        self.enc_int = nn.Linear(d, N_INTENTIONS)
-        self.enc_agg = nn.Linear(d, 1)
-        self.enc_gauss = nn.Linear(d, cfg.gauss_dim)
-        self.disc_int = _mlp([N_INTENTIONS, 32, 32, 1])
-        self.disc_agg = _mlp([1, 32, 32, 1])
-        self.disc_gauss = _mlp([cfg.gauss_dim, 64, 64, 1])
-        latent = N_INTENTIONS + 1 + cfg.gauss_dim
+        self.vanilla = cfg.variant == "vanilla"
+        if self.vanilla:
+            self.enc_gauss = nn.Linear(d, cfg.latent_dim)
+            self.disc_gauss = _mlp([cfg.latent_dim, 64, 64, 1])
+        else:
+            self.enc_int = nn.Linear(d, N_INTENTIONS)
+            self.enc_agg = nn.Linear(d, 1)
+            self.enc_gauss = nn.Linear(d, cfg.gauss_dim)
+            self.disc_int = _mlp([N_INTENTIONS, 32, 32, 1])
+            self.disc_agg = _mlp([1, 32, 32, 1])
+            self.disc_gauss = _mlp([cfg.gauss_dim, 64, 64, 1])
         self.dec_context = nn.Linear(d, cfg.decoder_context_dim) if cfg.decoder_context_dim else None
         h = cfg.decoder_hidden
-        self.decoder = _mlp([latent + cfg.decoder_context_dim, h, h, cfg.future_steps * 2])
-        self.mode_classifier = _mlp([d + cfg.future_steps * 2 + latent, 64, 1])
+        fc_in = cfg.latent_dim - (0 if self.vanilla else 1) + cfg.decoder_context_dim
+        self.decoder = _mlp([fc_in, h, h, cfg.future_steps * 2 + 2])
+        self.mode_classifier = _mlp([d + cfg.future_steps * 2 + cfg.latent_dim, 64, 1])
+
+    def discriminators(self) -> list[nn.Module]:
+        """The discriminators, one per latent group."""
+        return [self.disc_gauss] if self.vanilla else [self.disc_int, self.disc_agg, self.disc_gauss]
+
+    def encoder_heads(self) -> list[nn.Module]:
+        """The encoder G (trunk and heads)."""
+        heads = [self.enc_trunk, self.enc_gauss]
+        return heads if self.vanilla else [*heads, self.enc_int, self.enc_agg]
 
     # --- encoding -------------------------------------------------------------------------------------------
     def encode_features(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         """x [B, D] -> latents: ``int_logits`` [B, 3], ``z_int`` [B, 3], ``u`` [B, 1] (standard score of ln tau),
-        ``tau`` [B, 1] (s), ``z_gauss`` [B, G]."""
+        ``tau`` [B, 1] (s), ``z_gauss`` [B, G]. The vanilla variant has only ``z_gauss`` [B, 10]."""
         h = fnn.relu(self.enc_trunk(x))
+        if self.vanilla:
+            return {"z_gauss": self.enc_gauss(h)}
         logits = self.enc_int(h)
         u = self.enc_agg(h)
         return {
             "int_logits": logits,
             "z_int": torch.softmax(logits, dim=-1),
             "u": u,
-            "tau": torch.exp(self.cfg.agg_mu + self.cfg.agg_sigma * u),
+            "tau": self.headway_from_score(u),
             "z_gauss": self.enc_gauss(h),
         }
 
+    def headway_from_score(self, u: torch.Tensor) -> torch.Tensor:
+        """Time headway tau (s) from the standard score u of ln tau."""
+        return torch.exp(self.cfg.agg_mu + self.cfg.agg_sigma * u)
+
     def decode(
         self,
-        z_int: torch.Tensor,
-        u: torch.Tensor,
-        z_gauss: torch.Tensor,
-        x: torch.Tensor | None = None,
-        v0: torch.Tensor | None = None,
+        latents: dict[str, torch.Tensor],
+        x: torch.Tensor,
+        lead: dict[str, torch.Tensor],
     ) -> torch.Tensor:
-        """Latents (z_int [B, 3], u [B, 1], z_gauss [B, G]) -> future positions [B, F, 2] (m).
-
-        ``x`` [B, D] is needed if the decoder uses context, ``v0`` [B, 2] (present velocity, m/s) if ``residual_cv``.
-        """
-        parts = [z_int, u, z_gauss]
+        """Latents (``z_int`` [B, 3], ``u`` [B, 1], ``z_gauss`` [B, G]), context x [B, D] and the leader state (see
+        :func:`leader_state`) -> future positions [B, F, 2] (m, relative to the present position)."""
+        cfg = self.cfg
+        parts = [latents["z_gauss"]] if self.vanilla else [latents["z_int"], latents["z_gauss"]]
         if self.dec_context is not None:
-            if x is None:
-                raise ValueError("this TAE's decoder also needs the context feature x; pass x=")
             parts.append(self.dec_context(x))
-        out = self.decoder(torch.cat(parts, dim=-1)).reshape(-1, self.cfg.future_steps, 2) * POS_SCALE_M
-        if self.cfg.residual_cv:
-            if v0 is None:
-                raise ValueError("this TAE decodes around constant velocity; pass the present velocity v0=[B, 2]")
-            t = torch.arange(1, self.cfg.future_steps + 1, dtype=out.dtype, device=out.device) * 0.1
-            out = out + v0.unsqueeze(1) * t.view(1, -1, 1)
-        return out
+        raw = self.decoder(torch.cat(parts, dim=-1))
+        res = raw[:, : cfg.future_steps * 2].reshape(-1, cfg.future_steps, 2) * (POS_SCALE_M / 10.0)
+        t = torch.arange(1, cfg.future_steps + 1, dtype=raw.dtype, device=raw.device) * DT_S
+        v0 = lead["v0"]
+        if self.vanilla:
+            base = v0.unsqueeze(1) * t.view(1, -1, 1)
+            return base + res
+        tau = self.headway_from_score(latents["u"])[:, 0]
+        v_desired = v0[:, 0] + 5.0 * torch.tanh(raw[:, -2])
+        relax = 0.5 + 4.5 * torch.sigmoid(raw[:, -1])
+        long = car_following_rollout(v0[:, 0], lead["gap"], lead["speed"], tau, v_desired, relax, cfg.future_steps)
+        lat = v0[:, 1:2] * t.view(1, -1)
+        return torch.stack([long, lat], dim=-1) + res
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Encode and reconstruct: the latents plus ``x`` [B, D] and ``traj`` [B, F, 2] (m)."""
-        x = self.features(batch)
+        """Encode and reconstruct: the latents plus ``x`` [B, D], ``lead`` (leader state) and ``traj`` [B, F, 2]."""
+        lead = leader_state(batch)
+        x = self.features(batch, lead)
         z = self.encode_features(x)
         z["x"] = x
-        z["v0"] = batch["target_hist"][:, -1, 2:4]
-        z["traj"] = self.decode(z["z_int"], z["u"], z["z_gauss"], x, z["v0"])
+        z["lead"] = lead
+        z["traj"] = self.decode(z, x, lead)
         return z
 
     def mode_scores(self, x: torch.Tensor, trajs: torch.Tensor, latents: torch.Tensor) -> torch.Tensor:

@@ -3,8 +3,10 @@
 Per mini-batch: (1) the adversarial generation loss of eq. (adv-loss), ``mean_i log(1 - D_i(G_i(x)))``, updates the
 encoder G; (2) the discrimination loss of eq. (dis) updates the three discriminators against prior samples;
 (3) the semi-supervised loss of eq. (semi-loss) on the labelled windows of the batch only (cross-entropy on
-intention, squared error on the standardized log headway) updates the feature extractor and G; (4) the smooth-L1
-prediction loss over all 30 steps updates F, G and the decoder R. In the diversity stage (the last
+intention with inverse-square-root class weights, squared error on the standardized log headway) updates the
+feature extractor and G; (4) the smooth-L1 prediction loss over all 30 steps updates F, G and the decoder R;
+labelled windows are decoded with their labels in place of the encoder's behavior latents (teacher forcing).
+In the diversity stage (the last
 ``diversity_epochs``) the diversity loss of eq. (diversity_loss) over the six behavior-conditioned decodings is added
 to the prediction loss, and the mode classifier learns to pick the candidate closest to the ground truth.
 Each phase has its own Adam optimizer with the paper's learning rates.
@@ -26,7 +28,7 @@ from torch.nn import functional as fnn
 
 from generators.tae import N_INTENTIONS, TAE, TAEConfig
 
-MODEL_KEYS = ("target_hist", "nbr_hist", "nbr_mask", "lane_nodes", "lane_rel", "lane_mask")
+MODEL_KEYS = ("target_hist", "target_size", "nbr_hist", "nbr_mask", "nbr_size", "lane_nodes", "lane_rel", "lane_mask")
 
 
 @dataclass(frozen=True)
@@ -115,16 +117,35 @@ def behavior_candidates(z: dict[str, torch.Tensor], offset_sigma: float = 1.5) -
     return torch.stack(ints, dim=1), torch.stack(us, dim=1)
 
 
-def decode_candidates(model: TAE, z: dict[str, torch.Tensor]) -> torch.Tensor:
-    """Trajectories of the six behaviors of encoded agents (``z`` from ``TAE.forward``): [B, 6, F, 2] (m)."""
-    ints, us = behavior_candidates(z)
-    b, k = ints.shape[:2]
+def _repeat(t: torch.Tensor, k: int) -> torch.Tensor:
+    """[B, ...] -> [B * k, ...], each row k times in a row."""
+    return t.unsqueeze(1).expand(t.shape[0], k, *t.shape[1:]).reshape(t.shape[0] * k, *t.shape[1:])
 
-    def rep(t: torch.Tensor) -> torch.Tensor:
-        return t.unsqueeze(1).expand(b, k, *t.shape[1:]).reshape(b * k, *t.shape[1:])
 
-    trajs = model.decode(ints.reshape(b * k, -1), us.reshape(b * k, 1), rep(z["z_gauss"]), rep(z["x"]), rep(z["v0"]))
+def decode_latent_sets(model: TAE, z: dict[str, torch.Tensor], latents: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Decode K latent sets per agent: ``latents`` has [B, K, ...] tensors; ``z`` is the output of
+    ``TAE.forward`` (for x and the leader state). Returns [B, K, F, 2] (m)."""
+    b, k = next(iter(latents.values())).shape[:2]
+    flat = {name: v.reshape(b * k, *v.shape[2:]) for name, v in latents.items()}
+    lead = {name: _repeat(v, k) for name, v in z["lead"].items()}
+    trajs = model.decode(flat, _repeat(z["x"], k), lead)
     return trajs.reshape(b, k, model.cfg.future_steps, 2)
+
+
+def candidate_latents(model: TAE, z: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> dict:
+    """Six latent sets per agent [B, 6, ...]: the paper's six behaviors for TAE; for the vanilla AAE the encoded
+    latent and five prior samples (it has no behavior knobs)."""
+    if model.vanilla:
+        g = z["z_gauss"]
+        samples = torch.randn(g.shape[0], 5, g.shape[1], generator=generator)
+        return {"z_gauss": torch.cat([g.unsqueeze(1), samples], dim=1)}
+    ints, us = behavior_candidates(z)
+    return {"z_int": ints, "u": us, "z_gauss": z["z_gauss"].unsqueeze(1).expand(-1, 6, -1)}
+
+
+def flat_latents(latents: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Concatenate latent sets [B, K, ...] in a fixed order -> [B, K, L]."""
+    return torch.cat([latents[k] for k in ("z_int", "u", "z_gauss") if k in latents], dim=-1)
 
 
 def diversity_loss(trajs: torch.Tensor, sigma_d: float) -> torch.Tensor:
@@ -159,11 +180,22 @@ class TAETrainer:
         self.opt_adv = torch.optim.Adam(enc, lr=config.lr_adv)
         self.opt_disc = torch.optim.Adam(disc, lr=config.lr_disc)
         self.opt_semi = torch.optim.Adam(self.semi_params, lr=config.lr_semi)
+        freq = torch.tensor(model.cfg.intention_prior)
+        # inverse-square-root class weights: rare lane changes are learned without drowning the keep class
+        self.class_weights = (freq**-0.5) / (freq**-0.5 * freq).sum()
         self.optimizers = {"pred": self.opt_pred, "adv": self.opt_adv, "disc": self.opt_disc, "semi": self.opt_semi}
 
-    def _discriminate(self, z_int, u, z_gauss):
+    def _discriminate(self, z: dict[str, torch.Tensor]) -> list[torch.Tensor]:
         m = self.model
-        return m.disc_int(z_int), m.disc_agg(u), m.disc_gauss(z_gauss)
+        if m.vanilla:
+            return [m.disc_gauss(z["z_gauss"])]
+        return [m.disc_int(z["z_int"]), m.disc_agg(z["u"]), m.disc_gauss(z["z_gauss"])]
+
+    def _prior(self, n: int) -> dict[str, torch.Tensor]:
+        m = self.model
+        if m.vanilla:
+            return {"z_gauss": torch.randn(n, m.cfg.latent_dim, generator=self.generator)}
+        return sample_priors(m.cfg, n, self.generator)
 
     def step(self, batch: dict[str, torch.Tensor], diversity: bool = False) -> dict[str, float]:
         """One mini-batch of Algorithm 1; returns the losses."""
@@ -176,17 +208,17 @@ class TAETrainer:
         with torch.no_grad():
             x_fixed = m.features(inputs)
         z = m.encode_features(x_fixed)
-        d_fake = self._discriminate(z["z_int"], z["u"], z["z_gauss"])
+        d_fake = self._discriminate(z)
         loss_adv = torch.stack([-fnn.softplus(d).mean() for d in d_fake]).mean()  # log(1 - sigmoid(d))
         self.opt_adv.zero_grad(set_to_none=True)
         loss_adv.backward()
         self.opt_adv.step()
         # (2) discrimination loss -> D_i
-        prior = sample_priors(m.cfg, n, self.generator)
+        prior = self._prior(n)
         with torch.no_grad():
             z = m.encode_features(x_fixed)
-        d_real = self._discriminate(prior["z_int"], prior["u"], prior["z_gauss"])
-        d_fake = self._discriminate(z["z_int"], z["u"], z["z_gauss"])
+        d_real = self._discriminate(prior)
+        d_fake = self._discriminate(z)
         loss_disc = torch.stack([_bce(r, True) + _bce(f, False) for r, f in zip(d_real, d_fake, strict=True)]).mean()
         self.opt_disc.zero_grad(set_to_none=True)
         loss_disc.backward()
@@ -194,35 +226,52 @@ class TAETrainer:
         # (3) semi-supervised loss on labelled windows and (4) prediction loss, one forward pass
         out = m(inputs)
         int_label = batch["intention_label"].long()
-        has_int = int_label >= 0
+        has_int = (int_label >= 0) & (not m.vanilla)
         hw = batch["headway_label"]
-        has_hw = torch.isfinite(hw)
-        loss_semi = out["u"].sum() * 0.0
+        has_hw = torch.isfinite(hw) & (not m.vanilla)
+        loss_semi = out["z_gauss"].sum() * 0.0
+        u_all = (torch.log(torch.nan_to_num(hw, nan=1.0).clamp(min=1e-3)) - m.cfg.agg_mu) / m.cfg.agg_sigma
         if has_int.any():
-            loss_semi = loss_semi + fnn.cross_entropy(out["int_logits"][has_int], int_label[has_int])
+            loss_semi = loss_semi + fnn.cross_entropy(
+                out["int_logits"][has_int], int_label[has_int], weight=self.class_weights
+            )
         if has_hw.any():
-            u_label = (torch.log(hw[has_hw].clamp(min=1e-3)) - m.cfg.agg_mu) / m.cfg.agg_sigma
-            loss_semi = loss_semi + fnn.mse_loss(out["u"][has_hw, 0], u_label)
-        loss_pred = fnn.smooth_l1_loss(out["traj"], fut)
+            loss_semi = loss_semi + fnn.mse_loss(out["u"][has_hw, 0], u_all[has_hw])
+        # labelled windows decode with their labels (teacher forcing), so the decoder learns what each intention
+        # and headway look like; unlabelled windows decode with the encoder's latents
+        traj = out["traj"]
+        if not m.vanilla and (has_int.any() or has_hw.any()):
+            z_dec = {
+                "z_int": torch.where(
+                    has_int.unsqueeze(-1), fnn.one_hot(int_label.clamp(min=0), N_INTENTIONS).float(), out["z_int"]
+                ),
+                "u": torch.where(has_hw.unsqueeze(-1), u_all.unsqueeze(-1), out["u"]),
+                "z_gauss": out["z_gauss"],
+            }
+            traj = m.decode(z_dec, out["x"], out["lead"])
+        loss_pred = fnn.smooth_l1_loss(traj, fut)
         loss_div = torch.zeros(())
         loss_cls = torch.zeros(())
         if diversity:
-            cands = decode_candidates(m, out)
+            lat_sets = candidate_latents(m, out, self.generator)
+            cands = decode_latent_sets(m, out, lat_sets)
             loss_div = diversity_loss(cands, cfg.diversity_sigma)
-            ints, us = behavior_candidates(out)
-            lat = torch.cat([ints, us, out["z_gauss"].unsqueeze(1).expand(-1, ints.shape[1], -1)], dim=-1)
-            scores = m.mode_scores(out["x"].detach(), cands.detach(), lat.detach())
+            scores = m.mode_scores(out["x"].detach(), cands.detach(), flat_latents(lat_sets).detach())
             best = (cands.detach() - fut.unsqueeze(1)).norm(dim=-1).mean(-1).argmin(-1)
             loss_cls = fnn.cross_entropy(scores, best)
-        semi_grads = torch.autograd.grad(loss_semi, self.semi_params, retain_graph=True, allow_unused=True)
+        if m.vanilla:
+            semi_grads = [None] * len(self.semi_params)
+        else:
+            semi_grads = torch.autograd.grad(loss_semi, self.semi_params, retain_graph=True, allow_unused=True)
         self.opt_pred.zero_grad(set_to_none=True)
         (loss_pred + cfg.diversity_weight * loss_div + loss_cls).backward()
         pred_grads = [p.grad for p in self.pred_params]
         self.opt_pred.step()
-        self.opt_semi.zero_grad(set_to_none=True)
-        for p, g in zip(self.semi_params, semi_grads, strict=True):
-            p.grad = g
-        self.opt_semi.step()
+        if not m.vanilla:
+            self.opt_semi.zero_grad(set_to_none=True)
+            for p, g in zip(self.semi_params, semi_grads, strict=True):
+                p.grad = g
+            self.opt_semi.step()
         del pred_grads
         losses = {
             "adv": loss_adv,
@@ -305,6 +354,8 @@ def evaluate_losses(model: TAE, data: dict[str, torch.Tensor], batch_size: int =
         err = (out["traj"] - b["target_fut"]).norm(dim=-1)
         ade += float(err.mean(-1).sum())
         fde += float(err[:, -1].sum())
+        if model.vanilla:
+            continue
         lab = b["intention_label"].long()
         has = lab >= 0
         correct += int((out["int_logits"].argmax(-1)[has] == lab[has]).sum())

@@ -98,7 +98,7 @@ def _cmd_train_generator(args: argparse.Namespace) -> int:
         seed=args.seed,
         diversity_epochs=min(args.diversity_epochs, args.epochs),
     )
-    overrides = {"actor_channels": args.actor_channels, "lane_dim": args.lane_dim}
+    overrides = {"actor_channels": args.actor_channels, "lane_dim": args.lane_dim, "variant": args.variant}
     meta = train_generator(
         args.data,
         args.out,
@@ -109,6 +109,46 @@ def _cmd_train_generator(args: argparse.Namespace) -> int:
         max_train_windows=args.max_train_windows,
     )
     print(json.dumps({"checkpoint": str(args.out), "metrics": meta["metrics"]}, indent=2))
+    return 0
+
+
+def _cmd_eval_generator(args: argparse.Namespace) -> int:
+    import tempfile
+
+    import torch
+
+    from generators import dataset as ds
+    from generators.checkpoint import load_checkpoint
+    from generators.evaluation import evaluate, evaluate_real_pairs, markdown_table
+    from generators.model_store import default_checkpoint_path
+
+    torch.set_num_threads(args.threads)
+    ckpt = args.ckpt or str(default_checkpoint_path())
+    models = {"tae": load_checkpoint(ckpt)[0]}
+    for name, path in (("tae_no_diversity", args.no_diversity), ("vanilla_aae", args.vanilla)):
+        if path:
+            models[name] = load_checkpoint(path)[0]
+    arrays = ds.load_split(args.data, args.split)
+    result = {
+        "checkpoint": ckpt,
+        "data": args.data,
+        "split": args.split,
+        **evaluate(models, arrays, seed=args.seed, max_windows=args.max_windows),
+    }
+    if args.ngsim_pairs:
+        with tempfile.TemporaryDirectory() as tmp:
+            result["real_data"] = evaluate_real_pairs(models["tae"], args.ngsim_pairs, f"{tmp}/pairs")
+    print(markdown_table(result))
+    if "real_data" in result:
+        r = result["real_data"]
+        print(
+            f"\nNGSIM I-80 pairs, test split ({r['windows']} windows, longitudinal): TAE ADE {r['tae']['ade_m']:.2f} "
+            f"FDE {r['tae']['fde_m']:.2f} m; constant velocity ADE {r['constant_velocity']['ade_m']:.2f} "
+            f"FDE {r['constant_velocity']['fde_m']:.2f} m"
+        )
+    if args.json:
+        ds.atomic_write_json(Path(args.json), result)
+        print(f"\nwrote {args.json}")
     return 0
 
 
@@ -204,6 +244,12 @@ def build_parser() -> argparse.ArgumentParser:
     tg.add_argument("--diversity-epochs", type=int, default=5, help="final epochs with the diversity loss (default 5)")
     tg.add_argument("--batch-size", type=int, default=32, help="mini-batch size (default 32, as the paper)")
     tg.add_argument("--seed", type=int, default=0, help="seed of initialization, shuffling and prior samples")
+    tg.add_argument(
+        "--variant",
+        choices=["tae", "vanilla"],
+        default="tae",
+        help="tae, or vanilla (the baseline AAE: one Gaussian latent, no semi-supervision)",
+    )
     tg.add_argument("--actor-channels", type=int, default=32, help="channels of the history CNN (default 32)")
     tg.add_argument("--lane-dim", type=int, default=32, help="lane-node feature size (default 32)")
     tg.add_argument("--max-train-windows", type=int, default=None, help="use only the first N training windows")
@@ -211,6 +257,25 @@ def build_parser() -> argparse.ArgumentParser:
     tg.add_argument("--resume", action="store_true", help="continue an interrupted run with the same settings")
     tg.add_argument("--quiet", action="store_true", help="no progress output")
     tg.set_defaults(func=_cmd_train_generator)
+
+    ev = sub.add_parser(
+        "eval-generator",
+        help="evaluate a TAE checkpoint against baselines on a dataset's test split",
+        description="Prediction (ADE/FDE, minADE/minFDE over 6 modes), behavior prediction (intention accuracy, "
+        "aggressiveness MSE), DPGMM generation diversity, controllability, against constant velocity and, if "
+        "given, a vanilla AAE and TAE without the diversity loss. Prints a markdown table and writes JSON.",
+    )
+    ev.add_argument("--data", required=True, help="dataset directory")
+    ev.add_argument("--ckpt", help="TAE checkpoint (default: the bundled one)")
+    ev.add_argument("--vanilla", help="vanilla AAE checkpoint (train-generator --variant vanilla)")
+    ev.add_argument("--no-diversity", help="TAE checkpoint trained with --diversity-epochs 0")
+    ev.add_argument("--split", default="test", choices=["train", "val", "test"], help="split (default test)")
+    ev.add_argument("--ngsim-pairs", help="folder of NGSIM car-following pairs (with test/) for the real-data check")
+    ev.add_argument("--max-windows", type=int, default=None, help="evaluate only the first N windows")
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1), help="torch CPU threads")
+    ev.add_argument("--json", help="write the results here")
+    ev.set_defaults(func=_cmd_eval_generator)
     return parser
 
 

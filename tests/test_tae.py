@@ -13,7 +13,8 @@ from generators.tae import TAE, TAEConfig
 from generators.training import (
     TAETrainer,
     TrainConfig,
-    decode_candidates,
+    candidate_latents,
+    decode_latent_sets,
     prior_from_labels,
     train_generator,
     train_path_state,
@@ -43,14 +44,15 @@ def test_shapes_and_dtypes(batch):
     assert out["u"].shape == (32, 1) and out["tau"].shape == (32, 1) and bool((out["tau"] > 0).all())
     assert out["z_gauss"].shape == (32, 6)
     assert out["traj"].shape == (32, 30, 2) and out["traj"].dtype == torch.float32
-    cands = decode_candidates(model, out)
+    cands = decode_latent_sets(model, out, candidate_latents(model, out))
     assert cands.shape == (32, 6, 30, 2)
 
 
 def test_every_loss_decreases_on_a_fixed_batch(batch):
     b, prior = batch
     model = _model(prior)
-    trainer = TAETrainer(model, TrainConfig(seed=0, lr_pred=1e-3, lr_semi=1e-3, lr_adv=1e-3, lr_disc=1e-3))
+    # the supervised phases, with the adversarial game frozen (it is tested on its own below)
+    trainer = TAETrainer(model, TrainConfig(seed=0, lr_pred=1e-3, lr_semi=1e-3, lr_adv=1e-12, lr_disc=1e-12))
     first = trainer.step(b, diversity=True)
     for _ in range(40):
         last = trainer.step(b, diversity=True)

@@ -1,0 +1,247 @@
+"""Evaluation of a TAE checkpoint on a dataset's test split, against baselines (``tae-stress eval-generator``).
+
+Metrics (all on the same windows):
+
+- prediction: ADE / FDE at 3 s (m) of the most-likely trajectory, minADE / minFDE over the six behavior modes;
+- behavior prediction: intention accuracy (and per-class recall), aggressiveness MSE (s^2) and MSE / label variance;
+- generation diversity (the paper's Table I): number of DPGMM clusters (scikit-learn's Dirichlet-process
+  ``BayesianGaussianMixture``) whose weight exceeds 0.05 / 0.03 / 0.01, over the six generated trajectories per
+  window (PCA-reduced, standardized), and over the logged futures;
+- controllability: per window with a leader, Spearman correlation between the aggressiveness offset (prior-sigma
+  units, higher = more aggressive) and the generated trajectory's gap to the (constant-velocity) leader at 3 s and
+  its mean acceleration, averaged over windows; for forced intentions, the share of feasible windows (a lane exists
+  on that side) whose generated lateral displacement at 3 s goes the commanded way by at least 1 m;
+- constant velocity: the baseline ADE / FDE.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy import stats
+from sklearn.decomposition import PCA
+from sklearn.mixture import BayesianGaussianMixture
+
+from generators.tae import TAE
+from generators.training import _to_tensors, candidate_latents, decode_latent_sets, model_inputs
+
+SWEEP_OFFSETS = (-3.0, -2.0, -1.0, 0.0, 0.5, 1.0, 1.5)
+DPGMM_THRESHOLDS = (0.05, 0.03, 0.01)
+LATERAL_COMMAND_M = 1.0
+
+
+def constant_velocity(data: dict[str, torch.Tensor], steps: int = 30) -> torch.Tensor:
+    """Constant-velocity futures [N, F, 2] (m) from the present velocity."""
+    t = torch.arange(1, steps + 1, dtype=torch.float32) * 0.1
+    return data["target_hist"][:, -1, 2:4].unsqueeze(1) * t.view(1, -1, 1)
+
+
+def displacement_errors(pred: torch.Tensor, truth: torch.Tensor) -> dict[str, float]:
+    """ADE and FDE (m) of [N, F, 2] predictions; with [N, K, F, 2] also minADE / minFDE over K."""
+    if pred.dim() == 4:
+        err = (pred - truth.unsqueeze(1)).norm(dim=-1)
+        return {
+            "min_ade_m": float(err.mean(-1).min(1).values.mean()),
+            "min_fde_m": float(err[..., -1].min(1).values.mean()),
+        }
+    err = (pred - truth).norm(dim=-1)
+    return {"ade_m": float(err.mean()), "fde_m": float(err[:, -1].mean())}
+
+
+@torch.no_grad()
+def run_model(model: TAE, data: dict[str, torch.Tensor], batch_size: int = 1024, seed: int = 0) -> dict:
+    """Encodings, most-likely and six-mode trajectories of every window (tensors concatenated over batches)."""
+    model.eval()
+    gen = torch.Generator().manual_seed(seed)
+    parts: dict[str, list] = {}
+    n = data["target_fut"].shape[0]
+    for s in range(0, n, batch_size):
+        b = {k: v[s : s + batch_size] for k, v in data.items()}
+        out = model(model_inputs(b))
+        lat = candidate_latents(model, out, gen)
+        cands = decode_latent_sets(model, out, lat)
+        rec = {"cands": cands, "most_likely": cands[:, 0]}
+        if not model.vanilla:
+            rec.update(int_logits=out["int_logits"], tau=out["tau"][:, 0], u=out["u"][:, 0])
+            rec["has_leader"] = out["lead"]["has"]
+        for k, v in rec.items():
+            parts.setdefault(k, []).append(v)
+    return {k: torch.cat(v) for k, v in parts.items()}
+
+
+def behavior_metrics(res: dict, data: dict[str, torch.Tensor]) -> dict:
+    """Intention accuracy / recall and aggressiveness MSE against the labels."""
+    lab = data["intention_label"].long()
+    has = lab >= 0
+    pred = res["int_logits"].argmax(-1)
+    recall = {
+        name: float((pred[has & (lab == k)] == k).float().mean()) if bool((has & (lab == k)).any()) else None
+        for k, name in enumerate(("keep", "left", "right"))
+    }
+    hw = data["headway_label"]
+    ok = torch.isfinite(hw)
+    mse = float(((res["tau"][ok] - hw[ok]) ** 2).mean())
+    var = float(hw[ok].var())
+    return {
+        "intention_accuracy": float((pred[has] == lab[has]).float().mean()),
+        "intention_recall": recall,
+        "intention_windows": int(has.sum()),
+        "aggressiveness_mse_s2": mse,
+        "aggressiveness_label_var_s2": var,
+        "aggressiveness_mse_over_var": mse / var if var > 0 else None,
+        "aggressiveness_windows": int(ok.sum()),
+    }
+
+
+def dpgmm_cluster_counts(trajs: np.ndarray, seed: int = 0, max_components: int = 30, max_points: int = 6000) -> dict:
+    """DPGMM cluster counts at ``DPGMM_THRESHOLDS`` for trajectories [N, F, 2] (m)."""
+    rng = np.random.default_rng(seed)
+    flat = trajs.reshape(trajs.shape[0], -1).astype(np.float64)
+    if flat.shape[0] > max_points:
+        flat = flat[rng.choice(flat.shape[0], max_points, replace=False)]
+    flat = (flat - flat.mean(0)) / (flat.std(0) + 1e-6)
+    reduced = PCA(n_components=min(6, flat.shape[1]), random_state=seed).fit_transform(flat)
+    mix = BayesianGaussianMixture(
+        n_components=max_components,
+        weight_concentration_prior_type="dirichlet_process",
+        max_iter=300,
+        random_state=seed,
+    ).fit(reduced)
+    return {f"{t:.2f}": int((mix.weights_ > t).sum()) for t in DPGMM_THRESHOLDS}
+
+
+@torch.no_grad()
+def controllability(model: TAE, data: dict[str, torch.Tensor], max_windows: int = 2000) -> dict:
+    """Spearman of offset vs gap / mean acceleration, and forced-intention success rates (see module docstring)."""
+    model.eval()
+    n = min(max_windows, data["target_fut"].shape[0])
+    b = {k: v[:n] for k, v in data.items()}
+    out = model(model_inputs(b))
+    lead = out["lead"]
+    offsets = torch.tensor(SWEEP_OFFSETS)
+    k = len(SWEEP_OFFSETS)
+    most = torch.nn.functional.one_hot(out["z_int"].argmax(-1), 3).float()
+    lat = {
+        "z_int": most.unsqueeze(1).expand(-1, k, -1),
+        "u": (out["u"] - offsets.view(1, -1)).unsqueeze(-1),  # score offset s -> u - s
+        "z_gauss": out["z_gauss"].unsqueeze(1).expand(-1, k, -1),
+    }
+    trajs = decode_latent_sets(model, out, lat)  # [n, k, F, 2]
+    horizon = trajs.shape[2] * 0.1
+    lead_end = lead["gap"].unsqueeze(1) + lead["speed"].unsqueeze(1) * horizon
+    gap_end = (lead_end - trajs[:, :, -1, 0]).numpy()
+    v_start = lead["v0"][:, 0].unsqueeze(1)
+    v_end = (trajs[:, :, -1, 0] - trajs[:, :, -2, 0]) / 0.1
+    mean_acc = ((v_end - v_start) / horizon).numpy()
+    has = lead["has"].numpy()
+    rho_gap, rho_acc = [], []
+    for i in np.flatnonzero(has):
+        if np.ptp(gap_end[i]) > 1e-6:
+            rho_gap.append(stats.spearmanr(SWEEP_OFFSETS, gap_end[i]).statistic)
+        if np.ptp(mean_acc[i]) > 1e-6:
+            rho_acc.append(stats.spearmanr(SWEEP_OFFSETS, mean_acc[i]).statistic)
+    # forced intentions: feasible when the target's nearest lane node has a neighbour on that side
+    nodes = b["lane_nodes"][..., :2].norm(dim=-1).masked_fill(~b["lane_mask"].bool(), float("inf"))
+    nearest = nodes.argmin(dim=1)
+    rel = b["lane_rel"][torch.arange(n), nearest].long()  # [n, 4]
+    forced = {}
+    for name, cls, col, sign in (("left", 1, 2, -1.0), ("right", 2, 3, 1.0)):
+        feasible = rel[:, col] >= 0
+        latf = {
+            "z_int": torch.nn.functional.one_hot(torch.full((n,), cls), 3).float().unsqueeze(1),
+            "u": out["u"].unsqueeze(1),
+            "z_gauss": out["z_gauss"].unsqueeze(1),
+        }
+        lat_end = decode_latent_sets(model, out, latf)[:, 0, -1, 1]
+        ok = (sign * lat_end >= LATERAL_COMMAND_M) & feasible
+        forced[name] = {
+            "feasible_windows": int(feasible.sum()),
+            "success_rate": float(ok.sum() / feasible.sum()) if bool(feasible.any()) else None,
+        }
+    return {
+        "offsets_sigma": list(SWEEP_OFFSETS),
+        "windows_with_leader": int(has.sum()),
+        "spearman_offset_vs_gap": float(np.mean(rho_gap)) if rho_gap else None,
+        "spearman_offset_vs_mean_accel": float(np.mean(rho_acc)) if rho_acc else None,
+        "mean_gap_m_per_offset": [float(v) for v in gap_end[has].mean(0)] if has.any() else None,
+        "forced_intention": forced,
+    }
+
+
+def evaluate(
+    models: dict[str, TAE],
+    arrays: dict[str, np.ndarray],
+    seed: int = 0,
+    max_windows: int | None = None,
+    diversity_windows: int = 1000,
+) -> dict:
+    """All metrics for each named model and the constant-velocity baseline on windows ``arrays``."""
+    if max_windows:
+        arrays = {k: v[:max_windows] for k, v in arrays.items()}
+    data = _to_tensors(arrays)
+    truth = data["target_fut"]
+    result: dict = {"windows": int(truth.shape[0])}
+    cv = constant_velocity(data)
+    result["constant_velocity"] = displacement_errors(cv, truth)
+    result["logged_dpgmm_clusters"] = dpgmm_cluster_counts(truth[: diversity_windows * 6].numpy(), seed)
+    for name, model in models.items():
+        res = run_model(model, data, seed=seed)
+        entry = {**displacement_errors(res["most_likely"], truth), **displacement_errors(res["cands"], truth)}
+        gen = res["cands"][:diversity_windows].reshape(-1, *truth.shape[1:]).numpy()
+        entry["dpgmm_clusters"] = dpgmm_cluster_counts(gen, seed)
+        if not model.vanilla:
+            entry.update(behavior_metrics(res, data))
+            entry["controllability"] = controllability(model, data)
+        result[name] = entry
+    return result
+
+
+def longitudinal_errors(pred: torch.Tensor, truth: torch.Tensor) -> dict[str, float]:
+    """ADE / FDE (m) of the longitudinal coordinate only (for car-following data without lateral positions)."""
+    err = (pred[..., 0] - truth[..., 0]).abs()
+    return {"ade_m": float(err.mean()), "fde_m": float(err[:, -1].mean())}
+
+
+def evaluate_real_pairs(model: TAE, pairs_dir: str, work_dir: str) -> dict:
+    """ADE / FDE (longitudinal) of TAE's most-likely trajectory and of constant velocity on the held-out ``test/``
+    split of NGSIM car-following pairs (imported into ``work_dir``). Never trains or tunes on that split."""
+    from generators import dataset as ds
+    from generators.real_data import import_dataset
+
+    import_dataset("cf-pairs", pairs_dir, work_dir, progress=False)
+    arrays = ds.load_split(work_dir, "test")
+    data = _to_tensors(arrays)
+    res = run_model(model, data)
+    return {
+        "windows": int(data["target_fut"].shape[0]),
+        "tae": longitudinal_errors(res["most_likely"], data["target_fut"]),
+        "constant_velocity": longitudinal_errors(constant_velocity(data), data["target_fut"]),
+    }
+
+
+def markdown_table(result: dict) -> str:
+    """The main figures of :func:`evaluate` as a markdown table."""
+    names = [k for k, v in result.items() if isinstance(v, dict) and "ade_m" in v and k != "real_data"]
+    rows = [
+        "| model | ADE (m) | FDE (m) | minADE6 | minFDE6 | intention acc | agg MSE/var | DPGMM 0.05/0.03/0.01 |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name in names:
+        e = result[name]
+
+        def fmt(key, entry=e):
+            v = entry.get(key)
+            return f"{v:.3f}" if isinstance(v, float) else "-"
+
+        clusters = e.get("dpgmm_clusters", {})
+        dp = "/".join(str(clusters.get(f"{t:.2f}", "-")) for t in DPGMM_THRESHOLDS) if clusters else "-"
+        rows.append(
+            f"| {name} | {fmt('ade_m')} | {fmt('fde_m')} | {fmt('min_ade_m')} | {fmt('min_fde_m')} | "
+            f"{fmt('intention_accuracy')} | {fmt('aggressiveness_mse_over_var')} | {dp} |"
+        )
+    logged = result.get("logged_dpgmm_clusters")
+    if logged:
+        rows.append(
+            "| logged futures | | | | | | | " + "/".join(str(logged[f"{t:.2f}"]) for t in DPGMM_THRESHOLDS) + " |"
+        )
+    return "\n".join(rows)
