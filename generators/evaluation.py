@@ -168,6 +168,17 @@ def controllability(model: TAE, data: dict[str, torch.Tensor], max_windows: int 
     }
 
 
+def json_safe(obj):
+    """Replace NaN / inf (metrics over empty sets) by None, recursively, so results are valid JSON."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
+
+
 def evaluate(
     models: dict[str, TAE],
     arrays: dict[str, np.ndarray],
@@ -193,7 +204,7 @@ def evaluate(
             entry.update(behavior_metrics(res, data))
             entry["controllability"] = controllability(model, data)
         result[name] = entry
-    return result
+    return json_safe(result)
 
 
 def longitudinal_errors(pred: torch.Tensor, truth: torch.Tensor) -> dict[str, float]:
@@ -212,11 +223,13 @@ def evaluate_real_pairs(model: TAE, pairs_dir: str, work_dir: str) -> dict:
     arrays = ds.load_split(work_dir, "test")
     data = _to_tensors(arrays)
     res = run_model(model, data)
-    return {
-        "windows": int(data["target_fut"].shape[0]),
-        "tae": longitudinal_errors(res["most_likely"], data["target_fut"]),
-        "constant_velocity": longitudinal_errors(constant_velocity(data), data["target_fut"]),
-    }
+    return json_safe(
+        {
+            "windows": int(data["target_fut"].shape[0]),
+            "tae": longitudinal_errors(res["most_likely"], data["target_fut"]),
+            "constant_velocity": longitudinal_errors(constant_velocity(data), data["target_fut"]),
+        }
+    )
 
 
 def markdown_table(result: dict) -> str:

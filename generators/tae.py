@@ -314,28 +314,38 @@ def car_following_rollout(
     relax_s: torch.Tensor,
     steps: int,
     min_gap_m: float = 7.0,
+    substep_s: float = 0.3,
 ) -> torch.Tensor:
-    """Longitudinal positions [B, steps] (m from now) of a follower under an optimal-velocity car-following law.
+    """Longitudinal positions [B, steps] (m from now, every 0.1 s) of a follower under an optimal-velocity law.
 
-    The follower relaxes within ``relax_s`` seconds toward ``min(v_desired, (gap - min_gap_m) / tau + ...)``: the
-    speed at which its front-to-front distance ``gap`` would be ``v * tau``, so steady following has exactly the time
-    headway ``tau`` (s) of the aggressiveness latent, and a shorter ``tau`` never gives less progress. The leader
-    keeps its speed. All inputs are [B] (m, m/s, s); differentiable.
+    The follower relaxes within ``relax_s`` seconds toward ``min(v_desired, gap / tau)`` (with ``gap`` the
+    front-to-front distance, floored at ``min_gap_m``), the speed at which its time headway would be ``tau`` (s):
+    steady following has exactly the headway of the aggressiveness latent, and a shorter ``tau`` never gives less
+    progress. The leader keeps its speed. Integrated with ``substep_s`` steps (semi-implicit in v, exact positions
+    for piecewise-constant acceleration) and sampled at 0.1 s by linear interpolation. Inputs are [B]; differentiable.
     """
-    x = torch.zeros_like(v_now)
+    horizon = steps * DT_S
+    n_sub = int(round(horizon / substep_s))
+    h = horizon / n_sub
     v = v_now.clamp(min=0.0)
     gap = gap_now
-    out = []
-    for _ in range(steps):
-        v_opt = torch.minimum(v_desired, (gap - min_gap_m).clamp(min=0.0) / tau + min_gap_m / tau.clamp(min=0.5))
-        acc = ((v_opt - v) / relax_s).clamp(min=-8.0, max=3.0)
-        v_next = (v + acc * DT_S).clamp(min=0.0)
-        step = 0.5 * (v + v_next) * DT_S
+    x = torch.zeros_like(v_now)
+    xs = [x]
+    relax = relax_s.clamp(min=h)
+    for _ in range(n_sub):
+        v_opt = torch.minimum(v_desired, gap.clamp(min=min_gap_m) / tau)
+        acc = ((v_opt - v) / relax).clamp(min=-8.0, max=3.0)
+        v_next = (v + acc * h).clamp(min=0.0)
+        step = 0.5 * (v + v_next) * h
         x = x + step
-        gap = gap + lead_speed * DT_S - step
+        gap = gap + lead_speed * h - step
         v = v_next
-        out.append(x)
-    return torch.stack(out, dim=1)
+        xs.append(x)
+    coarse = torch.stack(xs, dim=1)  # [B, n_sub + 1] at 0, h, 2h, ...
+    t = torch.arange(1, steps + 1, dtype=v_now.dtype, device=v_now.device) * DT_S / h
+    lo = t.floor().long().clamp(max=n_sub - 1)
+    frac = (t - lo.to(t.dtype)).view(1, -1)
+    return coarse[:, lo] * (1 - frac) + coarse[:, lo + 1] * frac
 
 
 class TAE(nn.Module):
@@ -420,14 +430,16 @@ class TAE(nn.Module):
         lat = v0[:, 1:2] * t.view(1, -1)
         return torch.stack([long, lat], dim=-1) + res
 
-    def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Encode and reconstruct: the latents plus ``x`` [B, D], ``lead`` (leader state) and ``traj`` [B, F, 2]."""
+    def forward(self, batch: dict[str, torch.Tensor], decode: bool = True) -> dict[str, torch.Tensor]:
+        """Encode and reconstruct: the latents plus ``x`` [B, D], ``lead`` (leader state) and, if ``decode``,
+        ``traj`` [B, F, 2] (m)."""
         lead = leader_state(batch)
         x = self.features(batch, lead)
         z = self.encode_features(x)
         z["x"] = x
         z["lead"] = lead
-        z["traj"] = self.decode(z, x, lead)
+        if decode:
+            z["traj"] = self.decode(z, x, lead)
         return z
 
     def mode_scores(self, x: torch.Tensor, trajs: torch.Tensor, latents: torch.Tensor) -> torch.Tensor:
@@ -435,3 +447,74 @@ class TAE(nn.Module):
         b, k = trajs.shape[:2]
         inp = torch.cat([x.unsqueeze(1).expand(b, k, -1), trajs.reshape(b, k, -1) / POS_SCALE_M, latents], dim=-1)
         return self.mode_classifier(inp).squeeze(-1)
+
+
+@torch.no_grad()
+def scene_context(
+    model: TAE,
+    states: torch.Tensor,
+    mask: torch.Tensor,
+    sizes: torch.Tensor,
+    lane_nodes: torch.Tensor,
+    lane_rel: torch.Tensor,
+    targets: torch.Tensor,
+    max_neighbours: int = 8,
+    max_lane_nodes: int = 64,
+    neighbour_radius_m: float = 80.0,
+    lane_radius_m: float = 60.0,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Context features of many agents of ONE scene in a single batched pass (the closed-loop path).
+
+    Every vehicle's history is encoded once and the scene's lane graph once; each target then gathers its nearest
+    neighbours and lane segments, as the per-window path does with its cropped inputs.
+
+    Args:
+        states: [V, H, 5] world-frame x, y (m), vx, vy (m/s), heading (rad) of all vehicles over the history.
+        mask: [V, H] bool, observed frames.
+        sizes: [V, 2] length, width (m).
+        lane_nodes: [L, 5] world-frame lane segments (x, y, dir_x, dir_y, width); lane_rel: [L, 4] relations.
+        targets: [B] long, the vehicles to encode.
+
+    Returns:
+        x [B, D] and the leader state of each target (see :func:`leader_state`).
+    """
+    f = model.features
+    actor = f.actor(actor_inputs(states, mask))  # [V, C]
+    ones = torch.ones(1, lane_nodes.shape[0], dtype=torch.bool)
+    lanes = f.lanes(lane_nodes.unsqueeze(0), lane_rel.unsqueeze(0), ones)[0]  # [L, D]
+    pos = states[:, -1, :2]
+    present = mask[:, -1]
+    tpos = pos[targets]  # [B, 2]
+    d = torch.cdist(tpos, pos)
+    d = d.masked_fill(~present.unsqueeze(0), float("inf"))
+    d[torch.arange(len(targets)), targets] = float("inf")
+    d = d.masked_fill(d > neighbour_radius_m, float("inf"))
+    k = min(max_neighbours, pos.shape[0])
+    nd, nidx = torch.topk(d, k, dim=1, largest=False)
+    nbr_ok = torch.isfinite(nd)
+    nbr_rel = states[nidx, -1] - torch.cat([tpos, torch.zeros(len(targets), 3)], dim=1).unsqueeze(1)  # [B, K, 5]
+    dl = torch.cdist(tpos, lane_nodes[:, :2])
+    dl = dl.masked_fill(dl > lane_radius_m, float("inf"))
+    m = min(max_lane_nodes, lane_nodes.shape[0])
+    ld, lidx = torch.topk(dl, m, dim=1, largest=False)
+    lane_ok = torch.isfinite(ld)
+    lead = leader_state(
+        {
+            "nbr_hist": nbr_rel.unsqueeze(2),
+            "nbr_mask": nbr_ok.unsqueeze(2),
+            "nbr_size": sizes[nidx],
+            "target_size": sizes[targets],
+            "target_hist": states[targets, -1:, :],
+        }
+    )
+    x = f.combine(
+        actor[targets],
+        actor[nidx],
+        nbr_rel[..., :2],
+        nbr_ok,
+        lanes[lidx],
+        lane_nodes[lidx, :2] - tpos.unsqueeze(1),
+        lane_ok,
+        lead,
+    )
+    return x, lead

@@ -77,6 +77,11 @@ def init_weights(model: nn.Module, generator: torch.Generator) -> None:
                     fan_in = module.weight[0].numel()
                     bound = 1.0 / math.sqrt(fan_in)
                     nn.init.uniform_(module.bias, -bound, bound, generator=generator)
+        if isinstance(model, TAE):
+            # the decoder starts as its physical base motion (car following / constant velocity): zero residual
+            last = model.decoder[-1]
+            nn.init.zeros_(last.weight)
+            nn.init.zeros_(last.bias)
 
 
 def model_inputs(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -165,15 +170,10 @@ class TAETrainer:
         self.config = config
         self.generator = torch.Generator().manual_seed(config.seed)
         init_weights(model, self.generator)
-        enc = [
-            *model.enc_trunk.parameters(),
-            *model.enc_int.parameters(),
-            *model.enc_agg.parameters(),
-            *model.enc_gauss.parameters(),
-        ]
+        enc = [p for head in model.encoder_heads() for p in head.parameters()]
         feat = list(model.features.parameters())
         dec = [*model.decoder.parameters(), *(model.dec_context.parameters() if model.dec_context else [])]
-        disc = [*model.disc_int.parameters(), *model.disc_agg.parameters(), *model.disc_gauss.parameters()]
+        disc = [p for d in model.discriminators() for p in d.parameters()]
         self.pred_params = feat + enc + dec + list(model.mode_classifier.parameters())
         self.semi_params = feat + enc
         self.opt_pred = torch.optim.Adam(self.pred_params, lr=config.lr_pred)
@@ -224,7 +224,7 @@ class TAETrainer:
         loss_disc.backward()
         self.opt_disc.step()
         # (3) semi-supervised loss on labelled windows and (4) prediction loss, one forward pass
-        out = m(inputs)
+        out = m(inputs, decode=False)
         int_label = batch["intention_label"].long()
         has_int = (int_label >= 0) & (not m.vanilla)
         hw = batch["headway_label"]
@@ -239,8 +239,8 @@ class TAETrainer:
             loss_semi = loss_semi + fnn.mse_loss(out["u"][has_hw, 0], u_all[has_hw])
         # labelled windows decode with their labels (teacher forcing), so the decoder learns what each intention
         # and headway look like; unlabelled windows decode with the encoder's latents
-        traj = out["traj"]
-        if not m.vanilla and (has_int.any() or has_hw.any()):
+        z_dec = out
+        if not m.vanilla:
             z_dec = {
                 "z_int": torch.where(
                     has_int.unsqueeze(-1), fnn.one_hot(int_label.clamp(min=0), N_INTENTIONS).float(), out["z_int"]
@@ -248,7 +248,7 @@ class TAETrainer:
                 "u": torch.where(has_hw.unsqueeze(-1), u_all.unsqueeze(-1), out["u"]),
                 "z_gauss": out["z_gauss"],
             }
-            traj = m.decode(z_dec, out["x"], out["lead"])
+        traj = m.decode(z_dec, out["x"], out["lead"])
         loss_pred = fnn.smooth_l1_loss(traj, fut)
         loss_div = torch.zeros(())
         loss_cls = torch.zeros(())

@@ -1,0 +1,130 @@
+"""Benchmark: TAE inference for all agents of a scene, one batched pass versus one call per agent.
+
+Builds a highway scene with the synthetic population, takes one frame with N vehicles, and times on ONE torch
+thread: (a) the closed-loop path (:func:`generators.tae.scene_context` + encode + decode, all agents at once),
+(b) the per-window batched path over the same agents' dataset windows, (c) N batch-1 per-window calls (the
+per-vehicle baseline). Medians over repeats, same process.
+
+    python -m benchmarks.tae_inference --agents 50 --json benchmarks/results/tae_inference.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from generators.dataset import atomic_write_json
+from generators.model_store import default_checkpoint_path, load
+from generators.synth import SynthConfig, simulate_scene
+from generators.tae import TAE, TAEConfig, scene_context
+from generators.training import model_inputs
+from generators.windows import HISTORY_STEPS, WindowConfig, cut_windows
+
+
+def scene_tensors(agents: int, seed: int = 0) -> dict:
+    """A synthetic highway frame with at least ``agents`` fully observed vehicles, as scene tensors and windows."""
+    for attempt in range(20):
+        tracks, _ = simulate_scene(SynthConfig(scenes=1, seed=seed + attempt, scenario="highway", duration_s=12.0), 0)
+        t = 59
+        sl = slice(t - HISTORY_STEPS + 1, t + 1)
+        idx = np.flatnonzero(tracks.valid[:, sl].all(1) & tracks.valid[:, t + 30])
+        if len(idx) >= agents:
+            break
+    else:
+        raise RuntimeError(f"no synthetic scene with {agents} vehicles found")
+    idx = idx[np.argsort(tracks.x[idx, t])][:agents]
+    states = np.stack(
+        [tracks.x[idx, sl], tracks.y[idx, sl], tracks.vx[idx, sl], tracks.vy[idx, sl], tracks.heading[idx, sl]], -1
+    )
+    g = tracks.lane_graph
+    near = (g.nodes[:, 0] > tracks.x[idx, t].min() - 60) & (g.nodes[:, 0] < tracks.x[idx, t].max() + 60)
+    sel = np.flatnonzero(near)
+    local = -np.ones(len(g.nodes) + 1, dtype=np.int64)
+    local[sel] = np.arange(len(sel))
+    windows = cut_windows(tracks, 0, WindowConfig(stride_steps=1))
+    pick = np.flatnonzero(windows["present_frame"] == t)
+    pick = pick[np.isin(windows["vehicle_id"][pick], tracks.vehicle_ids[idx])]
+    return {
+        "states": torch.tensor(states, dtype=torch.float32),
+        "mask": torch.ones(len(idx), HISTORY_STEPS, dtype=torch.bool),
+        "sizes": torch.tensor(np.stack([tracks.length[idx], tracks.width[idx]], 1), dtype=torch.float32),
+        "lane_nodes": torch.tensor(g.nodes[sel], dtype=torch.float32),
+        "lane_rel": torch.tensor(local[g.node_rel[sel]]),
+        "windows": {k: torch.from_numpy(np.ascontiguousarray(v[pick])) for k, v in windows.items()},
+    }
+
+
+def _median_ms(fn, repeats: int) -> float:
+    for _ in range(5):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1000.0 * float(np.median(times))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--agents", type=int, default=50)
+    parser.add_argument("--repeats", type=int, default=200)
+    parser.add_argument("--ckpt", help="checkpoint (default: the bundled one, or an untrained default-size model)")
+    parser.add_argument("--json", help="write the results here")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    if args.ckpt or default_checkpoint_path().is_file():
+        model, _ = load(args.ckpt)
+    else:
+        model = TAE(TAEConfig()).eval()
+    s = scene_tensors(args.agents)
+    n = s["states"].shape[0]
+    targets = torch.arange(n)
+    win = model_inputs(s["windows"])
+
+    def closed_loop():
+        x, lead = scene_context(model, s["states"], s["mask"], s["sizes"], s["lane_nodes"], s["lane_rel"], targets)
+        z = model.encode_features(x)
+        return model.decode(z, x, lead)
+
+    def per_window():
+        return model(win)
+
+    singles = [{k: v[i : i + 1] for k, v in win.items()} for i in range(win["target_hist"].shape[0])]
+
+    def per_agent():
+        for b in singles:
+            model(b)
+
+    with torch.inference_mode():
+        scene_ms = _median_ms(closed_loop, args.repeats)
+        window_ms = _median_ms(per_window, max(20, args.repeats // 5))
+        single_ms = _median_ms(per_agent, max(10, args.repeats // 20))
+    result = {
+        "benchmark": "tae_inference",
+        "command": "python -m benchmarks.tae_inference " + " ".join(sys.argv[1:] if argv is None else argv),
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "torch_threads": 1},
+        "agents": n,
+        "lane_nodes": int(s["lane_nodes"].shape[0]),
+        "parameters": int(sum(p.numel() for p in model.parameters())),
+        "scene_batched_encode_decode_ms": scene_ms,
+        "window_batched_encode_decode_ms": window_ms,
+        "per_agent_calls_ms": single_ms,
+        "per_agent_over_scene_batched": single_ms / scene_ms,
+    }
+    print(json.dumps(result, indent=2))
+    if args.json:
+        atomic_write_json(Path(args.json), result)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,111 @@
+"""Physical meaning of TAE's knobs, the closed-loop scene path, and the evaluation on tiny data."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import torch
+
+from generators import dataset as ds
+from generators.checkpoint import save_checkpoint
+from generators.evaluation import evaluate, markdown_table
+from generators.tae import TAE, TAEConfig, car_following_rollout, leader_state, scene_context
+from generators.training import TAETrainer, TrainConfig, prior_from_labels
+from generators.windows import WindowConfig, cut_windows
+from tae_env.cli import main
+from tests.conftest import make_scene
+
+SMALL = dict(feature_dim=32, actor_channels=16, lane_dim=16, decoder_hidden=32)
+
+
+def test_car_following_steady_state_has_the_latent_headway():
+    v = torch.full((3,), 20.0)
+    tau = torch.tensor([1.0, 2.0, 3.0])
+    x = car_following_rollout(v, v * tau, v, tau, torch.full((3,), 30.0), torch.full((3,), 2.0), steps=30)
+    torch.testing.assert_close(x[:, -1], torch.full((3,), 60.0), rtol=1e-4, atol=1e-3)
+
+
+def test_shorter_headway_never_gives_less_progress():
+    rng = np.random.default_rng(0)
+    n = 200
+    v = torch.tensor(rng.uniform(5, 30, n), dtype=torch.float32)
+    gap = torch.tensor(rng.uniform(8, 120, n), dtype=torch.float32)
+    lead = torch.tensor(rng.uniform(0, 30, n), dtype=torch.float32)
+    vd = v + torch.tensor(rng.uniform(-3, 5, n), dtype=torch.float32)
+    relax = torch.tensor(rng.uniform(0.5, 5, n), dtype=torch.float32)
+    ends = [car_following_rollout(v, gap, lead, torch.full((n,), t), vd, relax, 30)[:, -1] for t in (0.8, 1.5, 3, 5)]
+    for a, b in zip(ends, ends[1:], strict=False):
+        assert bool((a >= b - 1e-4).all())
+
+
+def test_leader_state_finds_the_leader(scene):
+    w = cut_windows(scene, 0)
+    b = {k: torch.from_numpy(v) for k, v in w.items()}
+    lead = leader_state(b)
+    follower = torch.from_numpy(w["vehicle_id"] == 10)
+    assert bool(lead["has"][follower].all())
+    torch.testing.assert_close(lead["gap"][follower], torch.full((int(follower.sum()),), 29.5))
+    torch.testing.assert_close(lead["speed"][follower], torch.full((int(follower.sum()),), 20.0))
+
+
+def test_scene_path_matches_window_path():
+    scene = make_scene(n_frames=60)
+    w = cut_windows(scene, 0, WindowConfig(stride_steps=1))
+    t = 29
+    pick = np.flatnonzero(w["present_frame"] == t)
+    model = TAE(TAEConfig(**SMALL)).eval()
+    b = {k: torch.from_numpy(v[pick]) for k, v in w.items()}
+    sl = slice(t - 19, t + 1)
+    states = np.stack([scene.x[:, sl], scene.y[:, sl], scene.vx[:, sl], scene.vy[:, sl], scene.heading[:, sl]], -1)
+    g = scene.lane_graph
+    with torch.no_grad():
+        xw = model.features(b, leader_state(b))
+        xs, lead = scene_context(
+            model,
+            torch.tensor(states, dtype=torch.float32),
+            torch.ones(3, 20, dtype=torch.bool),
+            torch.tensor(np.stack([scene.length, scene.width], 1), dtype=torch.float32),
+            torch.tensor(g.nodes, dtype=torch.float32),
+            torch.tensor(g.node_rel),
+            torch.from_numpy(np.searchsorted(scene.vehicle_ids, w["vehicle_id"][pick])),
+        )
+    assert float((xs - xw).norm() / xw.norm()) < 0.1
+    assert torch.equal(lead["has"], leader_state(b)["has"])
+
+
+def test_evaluation_report_and_cli(tmp_path, tiny_dataset, capsys):
+    root, _ = tiny_dataset
+    arrays = ds.load_split(root, "train")
+    prior = prior_from_labels(arrays["headway_label"], arrays["intention_label"])
+    models = {}
+    for name, variant in (("tae", "tae"), ("vanilla_aae", "vanilla")):
+        model = TAE(TAEConfig(variant=variant, **SMALL, **prior))
+        trainer = TAETrainer(model, TrainConfig(seed=0, batch_size=16))
+        batch = {k: torch.from_numpy(v[:16]) for k, v in arrays.items()}
+        for _ in range(3):
+            trainer.step(batch, diversity=True)
+        models[name] = model.eval()
+    result = evaluate(models, ds.load_split(root, "test"), max_windows=200, diversity_windows=30)
+    for name in ("tae", "vanilla_aae"):
+        entry = result[name]
+        assert entry["ade_m"] > 0 and entry["min_ade_m"] <= entry["ade_m"] + 1e-6
+        assert set(entry["dpgmm_clusters"]) == {"0.05", "0.03", "0.01"}
+    tae = result["tae"]
+    assert 0.0 <= tae["intention_accuracy"] <= 1.0
+    ctrl = tae["controllability"]
+    assert len(ctrl["offsets_sigma"]) == 7
+    # the car-following layer makes more aggressiveness close the gap, even untrained
+    if ctrl["spearman_offset_vs_gap"] is not None:
+        assert ctrl["spearman_offset_vs_gap"] < 0
+    table = markdown_table(result)
+    assert "| tae |" in table and "| vanilla_aae |" in table and "logged futures" in table
+    ckpt = save_checkpoint(models["tae"], tmp_path / "tae.safetensors")
+    out = tmp_path / "eval.json"
+    code = main(
+        ["eval-generator", "--data", str(root), "--ckpt", str(ckpt), "--max-windows", "100", "--json", str(out)]
+    )
+    assert code == 0
+    assert "| tae |" in capsys.readouterr().out
+    saved = json.loads(out.read_text())
+    assert saved["tae"]["ade_m"] > 0 and saved["constant_velocity"]["ade_m"] > 0
