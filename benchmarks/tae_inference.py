@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def closed_loop():
         x, lead = scene_context(model, s["states"], s["mask"], s["sizes"], s["lane_nodes"], s["lane_rel"], targets)
-        z = model.encode_features(x)
+        z = model.encode_features(x, lead)
         return model.decode(z, x, lead)
 
     def per_window():

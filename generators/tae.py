@@ -334,7 +334,8 @@ def car_following_rollout(
     relax = relax_s.clamp(min=h)
     for _ in range(n_sub):
         v_opt = torch.minimum(v_desired, gap.clamp(min=min_gap_m) / tau)
-        acc = ((v_opt - v) / relax).clamp(min=-8.0, max=3.0)
+        acc = (v_opt - v) / relax
+        acc = torch.where(acc > 0, 3.0 * torch.tanh(acc / 3.0), 8.0 * torch.tanh(acc / 8.0))  # soft limits, m/s^2
         v_next = (v + acc * h).clamp(min=0.0)
         step = 0.5 * (v + v_next) * h
         x = x + step
@@ -384,14 +385,26 @@ class TAE(nn.Module):
         return heads if self.vanilla else [*heads, self.enc_int, self.enc_agg]
 
     # --- encoding -------------------------------------------------------------------------------------------
-    def encode_features(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+    def observed_score(self, lead: dict[str, torch.Tensor]) -> torch.Tensor:
+        """[B, 1] standard score of the currently observed time headway to the leader (0 without a leader)."""
+        v = lead["v0"][:, 0].clamp(min=0.5)
+        hw = (lead["gap"] / v).clamp(min=0.3, max=20.0)
+        u = (torch.log(hw) - self.cfg.agg_mu) / self.cfg.agg_sigma
+        return torch.where(lead["has"], u, torch.zeros_like(u)).unsqueeze(-1)
+
+    def encode_features(self, x: torch.Tensor, lead: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
         """x [B, D] -> latents: ``int_logits`` [B, 3], ``z_int`` [B, 3], ``u`` [B, 1] (standard score of ln tau),
-        ``tau`` [B, 1] (s), ``z_gauss`` [B, G]. The vanilla variant has only ``z_gauss`` [B, 10]."""
+        ``tau`` [B, 1] (s), ``z_gauss`` [B, G]. The vanilla variant has only ``z_gauss`` [B, 10].
+
+        With the leader state ``lead``, the aggressiveness head predicts a correction to the standard score of the
+        observed headway (a prior of domain knowledge: a driver's headway is close to what it is seen keeping)."""
         h = fnn.relu(self.enc_trunk(x))
         if self.vanilla:
             return {"z_gauss": self.enc_gauss(h)}
         logits = self.enc_int(h)
         u = self.enc_agg(h)
+        if lead is not None:
+            u = u + self.observed_score(lead)
         return {
             "int_logits": logits,
             "z_int": torch.softmax(logits, dim=-1),
@@ -435,7 +448,7 @@ class TAE(nn.Module):
         ``traj`` [B, F, 2] (m)."""
         lead = leader_state(batch)
         x = self.features(batch, lead)
-        z = self.encode_features(x)
+        z = self.encode_features(x, lead)
         z["x"] = x
         z["lead"] = lead
         if decode:

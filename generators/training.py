@@ -26,7 +26,7 @@ import torch
 from torch import nn
 from torch.nn import functional as fnn
 
-from generators.tae import N_INTENTIONS, TAE, TAEConfig
+from generators.tae import N_INTENTIONS, TAE, TAEConfig, leader_state
 
 MODEL_KEYS = ("target_hist", "target_size", "nbr_hist", "nbr_mask", "nbr_size", "lane_nodes", "lane_rel", "lane_mask")
 
@@ -206,8 +206,9 @@ class TAETrainer:
         n = fut.shape[0]
         # (1) adversarial generation loss -> G (features fixed)
         with torch.no_grad():
-            x_fixed = m.features(inputs)
-        z = m.encode_features(x_fixed)
+            lead_fixed = leader_state(inputs)
+            x_fixed = m.features(inputs, lead_fixed)
+        z = m.encode_features(x_fixed, lead_fixed)
         d_fake = self._discriminate(z)
         loss_adv = torch.stack([-fnn.softplus(d).mean() for d in d_fake]).mean()  # log(1 - sigmoid(d))
         self.opt_adv.zero_grad(set_to_none=True)
@@ -216,7 +217,7 @@ class TAETrainer:
         # (2) discrimination loss -> D_i
         prior = self._prior(n)
         with torch.no_grad():
-            z = m.encode_features(x_fixed)
+            z = m.encode_features(x_fixed, lead_fixed)
         d_real = self._discriminate(prior)
         d_fake = self._discriminate(z)
         loss_disc = torch.stack([_bce(r, True) + _bce(f, False) for r, f in zip(d_real, d_fake, strict=True)]).mean()
