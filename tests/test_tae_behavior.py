@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from generators import dataset as ds
@@ -109,3 +110,36 @@ def test_evaluation_report_and_cli(tmp_path, tiny_dataset, capsys):
     assert "| tae |" in capsys.readouterr().out
     saved = json.loads(out.read_text())
     assert saved["tae"]["ade_m"] > 0 and saved["constant_velocity"]["ade_m"] > 0
+
+
+def test_public_api_knobs(tiny_dataset, tmp_path):
+    from generators.api import BEHAVIOR_NAMES, TAEModel
+
+    root, _ = tiny_dataset
+    arrays = ds.load_split(root, "train")
+    prior = prior_from_labels(arrays["headway_label"], arrays["intention_label"])
+    model = TAE(TAEConfig(**SMALL, **prior))
+    trainer = TAETrainer(model, TrainConfig(seed=0, batch_size=16))
+    batch = {k: torch.from_numpy(v[:16]) for k, v in arrays.items()}
+    for _ in range(3):
+        trainer.step(batch, diversity=True)
+    tae = TAEModel.from_checkpoint(save_checkpoint(model, tmp_path / "m.safetensors"))
+    enc = tae.encode(batch)
+    assert enc["intention_probs"].shape == (16, 3) and enc["headway_s"].shape == (16,)
+    torch.testing.assert_close(tae.score_from_headway(enc["headway_s"]), enc["aggressiveness"], rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(tae.headway_from_score(enc["aggressiveness"]), enc["headway_s"], rtol=1e-4, atol=1e-4)
+    modes, probs = tae.predict(batch, k=3)
+    assert modes.shape == (16, 3, 30, 2) and probs.shape == (16, 3)
+    assert bool((probs[:, :-1] >= probs[:, 1:]).all())
+    six = tae.six_behaviors(batch)
+    assert list(six) == list(BEHAVIOR_NAMES)
+    # +offset = more aggressive = never less progress behind a leader (the car-following layer)
+    base = tae.generate(batch)
+    bold = tae.generate(batch, aggressiveness_offset=1.5)
+    has = enc["lead"]["has"]
+    assert bool((bold[has, -1, 0] >= base[has, -1, 0] - 1e-4).all())
+    torch.testing.assert_close(tae.generate(batch, headway_s=enc["headway_s"]), base, rtol=1e-4, atol=1e-3)
+    left = tae.generate(batch, intention="left")
+    assert left.shape == (16, 30, 2)
+    with pytest.raises(ValueError, match="intention must be one of"):
+        tae.generate(batch, intention="up")
