@@ -1,7 +1,8 @@
 """Benchmark: TAE inference for all agents of a scene, one batched pass versus one call per agent.
 
 Builds a highway scene with the synthetic population, takes one frame with N vehicles, and times on ONE torch
-thread: (a) the closed-loop path (:func:`generators.tae.scene_context` + encode + decode, all agents at once),
+thread: (a) the closed-loop path (:func:`generators.tae.scene_context` + encode + decode, all agents at once), with the
+static lane-graph encoding computed in the call and cached (as the environment does per road),
 (b) the per-window batched path over the same agents' dataset windows, (c) N batch-1 per-window calls (the
 per-vehicle baseline). Medians over repeats, same process.
 
@@ -24,7 +25,7 @@ import torch
 from generators.dataset import atomic_write_json
 from generators.model_store import default_checkpoint_path, load
 from generators.synth import SynthConfig, simulate_scene
-from generators.tae import TAE, TAEConfig, scene_context
+from generators.tae import TAE, TAEConfig, encode_lane_graph, scene_context
 from generators.training import model_inputs
 from generators.windows import HISTORY_STEPS, WindowConfig, cut_windows
 
@@ -32,7 +33,8 @@ from generators.windows import HISTORY_STEPS, WindowConfig, cut_windows
 def scene_tensors(agents: int, seed: int = 0) -> dict:
     """A synthetic highway frame with at least ``agents`` fully observed vehicles, as scene tensors and windows."""
     for attempt in range(20):
-        tracks, _ = simulate_scene(SynthConfig(scenes=1, seed=seed + attempt, scenario="highway", duration_s=12.0), 0)
+        config = SynthConfig(scenes=1, seed=seed + attempt, scenario="highway", duration_s=12.0)
+        tracks, _ = simulate_scene(config, 0, vehicles=agents + 5)
         t = 59
         sl = slice(t - HISTORY_STEPS + 1, t + 1)
         idx = np.flatnonzero(tracks.valid[:, sl].all(1) & tracks.valid[:, t + 30])
@@ -90,10 +92,15 @@ def main(argv: list[str] | None = None) -> int:
     targets = torch.arange(n)
     win = model_inputs(s["windows"])
 
-    def closed_loop():
-        x, lead = scene_context(model, s["states"], s["mask"], s["sizes"], s["lane_nodes"], s["lane_rel"], targets)
+    def closed_loop(lane_feats=None):
+        x, lead = scene_context(
+            model, s["states"], s["mask"], s["sizes"], s["lane_nodes"], s["lane_rel"], targets, lane_feats=lane_feats
+        )
         z = model.encode_features(x, lead)
         return model.decode(z, x, lead)
+
+    with torch.inference_mode():
+        cached = encode_lane_graph(model, s["lane_nodes"], s["lane_rel"])
 
     def per_window():
         return model(win)
@@ -106,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
 
     with torch.inference_mode():
         scene_ms = _median_ms(closed_loop, args.repeats)
+        scene_cached_ms = _median_ms(lambda: closed_loop(cached), args.repeats)
+        lane_ms = _median_ms(lambda: encode_lane_graph(model, s["lane_nodes"], s["lane_rel"]), args.repeats)
         window_ms = _median_ms(per_window, max(20, args.repeats // 5))
         single_ms = _median_ms(per_agent, max(10, args.repeats // 20))
     result = {
@@ -116,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
         "lane_nodes": int(s["lane_nodes"].shape[0]),
         "parameters": int(sum(p.numel() for p in model.parameters())),
         "scene_batched_encode_decode_ms": scene_ms,
+        "scene_batched_encode_decode_cached_lanes_ms": scene_cached_ms,
+        "lane_graph_encoding_ms": lane_ms,
         "window_batched_encode_decode_ms": window_ms,
         "per_agent_calls_ms": single_ms,
         "per_agent_over_scene_batched": single_ms / scene_ms,

@@ -179,13 +179,16 @@ def _spawn(road: Road, rng: np.random.Generator, lane, s: float, prior: dict, ui
     return v
 
 
-def simulate_scene(config: SynthConfig, index: int, prior: dict | None = None) -> tuple[SceneTracks, dict]:
+def simulate_scene(
+    config: SynthConfig, index: int, prior: dict | None = None, vehicles: int | None = None
+) -> tuple[SceneTracks, dict]:
     """Roll out scene ``index`` of a job and return its tracks and a summary (vehicles, crashes, layout).
 
     Args:
         config: the job's settings.
         index: scene number; its random stream is child ``index`` of ``SeedSequence(config.seed)``.
         prior: ``{"mu", "sigma"}`` of the log-normal headway prior; the bundled NGSIM fit by default.
+        vehicles: override the drawn vehicle count of a highway scene (benchmarks use it for a fixed size).
     """
     prior = prior or load_headway_prior()["lognormal"]
     seq = np.random.SeedSequence(config.seed).spawn(index + 1)[index]
@@ -198,6 +201,7 @@ def simulate_scene(config: SynthConfig, index: int, prior: dict | None = None) -
         net = RoadNetwork.straight_road_network(lanes, length=10000.0, speed_limit=30.0)
         road = Road(network=net, np_random=np.random.RandomState(int(rng.integers(2**31))), record_history=False)
         count = int(rng.integers(25, 46))
+        count = vehicles if vehicles is not None else count
         density = float(rng.uniform(0.4, 1.4))  # gap multiplier: lower is denser
         heads = rng.uniform(0.0, 40.0, size=lanes)
         for _ in range(count):

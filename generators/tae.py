@@ -463,6 +463,13 @@ class TAE(nn.Module):
 
 
 @torch.no_grad()
+def encode_lane_graph(model: TAE, lane_nodes: torch.Tensor, lane_rel: torch.Tensor) -> torch.Tensor:
+    """Lane-segment features [L, D] of a scene's lane graph (static: compute once per road and reuse)."""
+    ones = torch.ones(1, lane_nodes.shape[0], dtype=torch.bool)
+    return model.features.lanes(lane_nodes.unsqueeze(0), lane_rel.unsqueeze(0), ones)[0]
+
+
+@torch.no_grad()
 def scene_context(
     model: TAE,
     states: torch.Tensor,
@@ -475,6 +482,7 @@ def scene_context(
     max_lane_nodes: int = 64,
     neighbour_radius_m: float = 80.0,
     lane_radius_m: float = 60.0,
+    lane_feats: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Context features of many agents of ONE scene in a single batched pass (the closed-loop path).
 
@@ -487,14 +495,14 @@ def scene_context(
         sizes: [V, 2] length, width (m).
         lane_nodes: [L, 5] world-frame lane segments (x, y, dir_x, dir_y, width); lane_rel: [L, 4] relations.
         targets: [B] long, the vehicles to encode.
+        lane_feats: [L, D] output of :func:`encode_lane_graph` for these lane nodes, if already computed.
 
     Returns:
         x [B, D] and the leader state of each target (see :func:`leader_state`).
     """
     f = model.features
     actor = f.actor(actor_inputs(states, mask))  # [V, C]
-    ones = torch.ones(1, lane_nodes.shape[0], dtype=torch.bool)
-    lanes = f.lanes(lane_nodes.unsqueeze(0), lane_rel.unsqueeze(0), ones)[0]  # [L, D]
+    lanes = lane_feats if lane_feats is not None else encode_lane_graph(model, lane_nodes, lane_rel)  # [L, D]
     pos = states[:, -1, :2]
     present = mask[:, -1]
     tpos = pos[targets]  # [B, 2]
