@@ -11,16 +11,12 @@ process as the baseline of the parallel speed-up.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-from generators.dataset import atomic_write_json
+from benchmarks.report import header, publish
 from generators.synth import SynthConfig, synthesize
 
 
@@ -57,9 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(tmp, ignore_errors=True)
     target = args.target_windows
     result = {
-        "benchmark": "data_generation",
-        "command": "python -m benchmarks.data_generation " + " ".join(sys.argv[1:] if argv is None else argv),
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
+        **header("data_generation", argv),
         "baseline_1_worker": base,
         "main": run,
         "parallel_speedup": run["windows_per_s"] / base["windows_per_s"],
@@ -67,9 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         "seconds_for_target": run["seconds"] if run["windows"] >= target else target / run["windows_per_s"],
         "target_measured": run["windows"] >= target,
     }
-    print(json.dumps(result, indent=2))
-    if args.json:
-        atomic_write_json(Path(args.json), result)
+    publish(result, args.json)
     return 0
 
 

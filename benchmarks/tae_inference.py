@@ -12,17 +12,12 @@ per-vehicle baseline). Medians over repeats, same process.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-from generators.dataset import atomic_write_json
+from benchmarks.report import header, publish
 from generators.model_store import default_checkpoint_path, load
 from generators.synth import SynthConfig, simulate_scene
 from generators.tae import TAE, TAEConfig, encode_lane_graph, scene_context
@@ -118,9 +113,8 @@ def main(argv: list[str] | None = None) -> int:
         window_ms = _median_ms(per_window, max(20, args.repeats // 5))
         single_ms = _median_ms(per_agent, max(10, args.repeats // 20))
     result = {
-        "benchmark": "tae_inference",
-        "command": "python -m benchmarks.tae_inference " + " ".join(sys.argv[1:] if argv is None else argv),
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "torch_threads": 1},
+        **header("tae_inference", argv),
+        "torch_threads": 1,
         "agents": n,
         "lane_nodes": int(s["lane_nodes"].shape[0]),
         "parameters": int(sum(p.numel() for p in model.parameters())),
@@ -131,9 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         "per_agent_calls_ms": single_ms,
         "per_agent_over_scene_batched": single_ms / scene_ms,
     }
-    print(json.dumps(result, indent=2))
-    if args.json:
-        atomic_write_json(Path(args.json), result)
+    publish(result, args.json)
     return 0
 
 

@@ -38,7 +38,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -47,6 +46,7 @@ from safetensors import SafetensorError
 from safetensors.numpy import load_file, save_file
 from torch.utils.data import Dataset
 
+from generators.atomic_io import atomic_path, atomic_write_json
 from generators.labels import INTENTIONS
 from generators.windows import (
     FUTURE_STEPS,
@@ -93,28 +93,6 @@ def shard_name(scene_index: int) -> str:
     return f"{SHARD_DIR}/scene_{scene_index:05d}.safetensors"
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that a reader sees either the old file or the complete new one."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_json(path: Path, obj) -> None:
-    """Write ``obj`` as indented, key-sorted JSON atomically."""
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n").encode())
-
-
 def write_shard(root: Path, scene_index: int, arrays: dict[str, np.ndarray]) -> tuple[str, str]:
     """Write one scene's windows atomically. Returns (relative file name, sha256 of the file)."""
     missing = [k for k in REQUIRED_ARRAYS if k not in arrays]
@@ -122,19 +100,8 @@ def write_shard(root: Path, scene_index: int, arrays: dict[str, np.ndarray]) -> 
         raise ValueError(f"shard of scene {scene_index} lacks arrays {missing}")
     rel = shard_name(scene_index)
     path = Path(root) / rel
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         save_file({k: np.ascontiguousarray(v) for k, v in arrays.items()}, tmp, metadata={"scene_id": str(scene_index)})
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return rel, file_sha256(path)
 
 

@@ -30,7 +30,8 @@ import numpy as np
 import pandas as pd
 from scipy.signal import savgol_filter
 
-from generators.dataset import MANIFEST_NAME, SPLITS, atomic_write_json, base_manifest, finalize_dataset, write_shard
+from generators.atomic_io import atomic_write_json
+from generators.dataset import MANIFEST_NAME, SPLITS, base_manifest, finalize_dataset, write_shard
 from generators.labels import leaders_and_headways
 from generators.lane_graph import straight_lanes
 from generators.tracks import DT_S, SceneTracks

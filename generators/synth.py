@@ -26,6 +26,7 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.objects import Obstacle
 
 from generators import dataset as ds
+from generators.atomic_io import atomic_write_json
 from generators.headway_fit import load_headway_prior
 from generators.lane_graph import from_highway_network
 from generators.population import PopulationVehicle, driver_table, sample_driver
@@ -347,7 +348,7 @@ def synthesize(
                 f"--resume with different settings than the job in {root}: {diff or ['headway prior']} "
                 "differ; rerun with the original settings or use a new --out directory"
             )
-    ds.atomic_write_json(job_path, job)
+    atomic_write_json(job_path, job)
     entries: dict[int, dict] = {}
     todo = []
     for i in range(config.scenes):
@@ -363,7 +364,7 @@ def synthesize(
     def _done(entry: dict) -> None:
         nonlocal windows
         index = int(entry["file"].split("_")[-1].split(".")[0])
-        ds.atomic_write_json(root / ds.SHARD_DIR / f"scene_{index:05d}.json", entry)
+        atomic_write_json(root / ds.SHARD_DIR / f"scene_{index:05d}.json", entry)
         entries[index] = entry
         windows += entry["windows"]
         bar.update(1)

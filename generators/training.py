@@ -400,6 +400,7 @@ def train_generator(
     from tqdm import tqdm
 
     from generators import dataset as ds
+    from generators.atomic_io import atomic_path
     from generators.checkpoint import save_checkpoint
 
     out = Path(out)
@@ -469,13 +470,9 @@ def train_generator(
                 f"disc {entry['disc']:.4f}{vtxt}",
                 flush=True,
             )
-        tmp = state_path.with_name(state_path.name + ".tmp")
-        save_file(
-            trainer.state_tensors(),
-            str(tmp),
-            metadata={"state": json.dumps({"run": run_id, "epoch": epoch, "log": log})},
-        )
-        tmp.replace(state_path)
+        with atomic_path(state_path) as tmp:
+            meta = {"state": json.dumps({"run": run_id, "epoch": epoch, "log": log})}
+            save_file(trainer.state_tensors(), tmp, metadata=meta)
     metadata = {
         "dataset_manifest_sha256": manifest_hash,
         "dataset": str(data_dir),

@@ -75,7 +75,7 @@ def _cmd_stats(args: argparse.Namespace) -> int:
 
 
 def _cmd_fit_headway(args: argparse.Namespace) -> int:
-    from generators.dataset import atomic_write_json
+    from generators.atomic_io import atomic_write_json
     from generators.headway_fit import fit_headways, read_headway_column
 
     fit = fit_headways(read_headway_column(args.path))
@@ -118,6 +118,7 @@ def _cmd_eval_generator(args: argparse.Namespace) -> int:
     import torch
 
     from generators import dataset as ds
+    from generators.atomic_io import atomic_write_json
     from generators.checkpoint import load_checkpoint
     from generators.evaluation import evaluate, evaluate_real_pairs, markdown_table
     from generators.model_store import default_checkpoint_path
@@ -147,7 +148,7 @@ def _cmd_eval_generator(args: argparse.Namespace) -> int:
             f"FDE {r['constant_velocity']['fde_m']:.2f} m"
         )
     if args.json:
-        ds.atomic_write_json(Path(args.json), result)
+        atomic_write_json(Path(args.json), result)
         print(f"\nwrote {args.json}")
     return 0
 

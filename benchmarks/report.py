@@ -1,0 +1,28 @@
+"""What every benchmark records beside its figures: the command that made them and the machine."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+from pathlib import Path
+
+from generators.atomic_io import atomic_write_json
+
+
+def header(name: str, argv: list[str] | None) -> dict:
+    """``benchmark``, ``command`` and ``machine`` fields of a result."""
+    args = sys.argv[1:] if argv is None else argv
+    return {
+        "benchmark": name,
+        "command": f"python -m benchmarks.{name} " + " ".join(args),
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
+    }
+
+
+def publish(result: dict, json_path: str | None) -> None:
+    """Print the result as JSON and, if asked, write it atomically to ``json_path``."""
+    print(json.dumps(result, indent=2))
+    if json_path:
+        atomic_write_json(Path(json_path), result)
