@@ -5,7 +5,8 @@ encoder G; (2) the discrimination loss of eq. (dis) updates the three discrimina
 (3) the semi-supervised loss of eq. (semi-loss) on the labelled windows of the batch only (cross-entropy on
 intention with inverse-square-root class weights, squared error on the standardized log headway) updates the
 feature extractor and G; (4) the smooth-L1 prediction loss over all 30 steps updates F, G and the decoder R;
-labelled windows are decoded with their labels in place of the encoder's behavior latents (teacher forcing).
+a share ``teacher_forcing`` of the labelled windows is decoded with the labels in place of the encoder's behavior
+latents, so the decoder learns what each intention and headway look like.
 In the diversity stage (the last
 ``diversity_epochs``) the diversity loss of eq. (diversity_loss) over the six behavior-conditioned decodings is added
 to the prediction loss, and the mode classifier learns to pick the candidate closest to the ground truth.
@@ -41,6 +42,8 @@ class TrainConfig:
         lr_pred, lr_adv, lr_disc, lr_semi: Adam learning rates of the four phases.
         diversity_epochs: final epochs that add the diversity loss and train the mode classifier.
         diversity_weight: weight of the diversity loss; diversity_sigma: sigma_d of eq. (diversity_loss) (m^2).
+        teacher_forcing: share of labelled windows decoded with their labels instead of the encoder's behavior
+            latents (the rest teach the decoder to predict from what the encoder infers).
         seed: seed of initialization, shuffling and prior sampling.
     """
 
@@ -53,6 +56,7 @@ class TrainConfig:
     diversity_epochs: int = 5
     diversity_weight: float = 1.0
     diversity_sigma: float = 100.0
+    teacher_forcing: float = 1.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -63,6 +67,8 @@ class TrainConfig:
         for name in ("lr_pred", "lr_adv", "lr_disc", "lr_semi", "diversity_sigma"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if not 0.0 <= self.teacher_forcing <= 1.0:
+            raise ValueError(f"teacher_forcing must be within [0, 1], got {self.teacher_forcing!r}")
         if not 0 <= self.diversity_epochs <= self.epochs:
             raise ValueError(f"diversity_epochs must be within [0, epochs={self.epochs}], got {self.diversity_epochs}")
 
@@ -242,11 +248,16 @@ class TAETrainer:
         # and headway look like; unlabelled windows decode with the encoder's latents
         z_dec = out
         if not m.vanilla:
+            if cfg.teacher_forcing >= 1.0:
+                forced = torch.ones(n, dtype=torch.bool)
+            else:
+                forced = torch.rand(n, generator=self.generator) < cfg.teacher_forcing
+            force_int, force_hw = has_int & forced, has_hw & forced
             z_dec = {
                 "z_int": torch.where(
-                    has_int.unsqueeze(-1), fnn.one_hot(int_label.clamp(min=0), N_INTENTIONS).float(), out["z_int"]
+                    force_int.unsqueeze(-1), fnn.one_hot(int_label.clamp(min=0), N_INTENTIONS).float(), out["z_int"]
                 ),
-                "u": torch.where(has_hw.unsqueeze(-1), u_all.unsqueeze(-1), out["u"]),
+                "u": torch.where(force_hw.unsqueeze(-1), u_all.unsqueeze(-1), out["u"]),
                 "z_gauss": out["z_gauss"],
             }
         traj = m.decode(z_dec, out["x"], out["lead"])
