@@ -166,3 +166,20 @@ def test_train_generator_resumes_to_identical_weights(tmp_path, tiny_dataset, mo
     assert meta_a["log"] == meta_b["log"]
     for v1, v2 in zip(a.state_dict().values(), b.state_dict().values(), strict=True):
         assert torch.equal(v1, v2)
+
+
+def test_bundled_checkpoint_loads_offline_and_predicts(batch):
+    import generators
+    from generators.api import TAEModel
+    from generators.model_store import default_checkpoint_path
+
+    path = default_checkpoint_path()
+    assert path.is_file() and path.stat().st_size <= 5 * 1024 * 1024
+    model, meta = generators.load()
+    assert meta["format"] == "tae-stress-tae" and meta["dataset_manifest_sha256"]
+    assert 0.0 < meta["prior"]["agg_sigma"] < 1.0
+    b, _ = batch
+    tae = TAEModel(model, meta)
+    modes, probs = tae.predict(b, k=6)
+    assert bool(torch.isfinite(modes).all()) and torch.allclose(probs.sum(-1), torch.ones(len(probs)), atol=1e-5)
+    assert bool((tae.encode(b)["headway_s"] > 0).all())
