@@ -67,6 +67,8 @@ class TrainConfig:
         for name in ("lr_pred", "lr_adv", "lr_disc", "lr_semi", "diversity_sigma"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if not self.diversity_weight >= 0:
+            raise ValueError(f"diversity_weight must be >= 0, got {self.diversity_weight!r}")
         if not 0.0 <= self.teacher_forcing <= 1.0:
             raise ValueError(f"teacher_forcing must be within [0, 1], got {self.teacher_forcing!r}")
         if not 0 <= self.diversity_epochs <= self.epochs:

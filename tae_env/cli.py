@@ -97,6 +97,7 @@ def _cmd_train_generator(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         seed=args.seed,
         diversity_epochs=min(args.diversity_epochs, args.epochs),
+        diversity_weight=args.diversity_weight,
     )
     overrides = {"actor_channels": args.actor_channels, "lane_dim": args.lane_dim, "variant": args.variant}
     meta = train_generator(
@@ -244,6 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     tg.add_argument("--epochs", type=int, default=30, help="epochs (default 30, as the paper)")
     tg.add_argument("--diversity-epochs", type=int, default=5, help="final epochs with the diversity loss (default 5)")
     tg.add_argument("--batch-size", type=int, default=32, help="mini-batch size (default 32, as the paper)")
+    tg.add_argument("--diversity-weight", type=float, default=1.0, help="weight of the diversity loss (default 1)")
     tg.add_argument("--seed", type=int, default=0, help="seed of initialization, shuffling and prior samples")
     tg.add_argument(
         "--variant",
