@@ -279,14 +279,12 @@ class TAETrainer:
             semi_grads = torch.autograd.grad(loss_semi, self.semi_params, retain_graph=True, allow_unused=True)
         self.opt_pred.zero_grad(set_to_none=True)
         (loss_pred + cfg.diversity_weight * loss_div + loss_cls).backward()
-        pred_grads = [p.grad for p in self.pred_params]
         self.opt_pred.step()
         if not m.vanilla:
             self.opt_semi.zero_grad(set_to_none=True)
             for p, g in zip(self.semi_params, semi_grads, strict=True):
                 p.grad = g
             self.opt_semi.step()
-        del pred_grads
         losses = {
             "adv": loss_adv,
             "disc": loss_disc,
@@ -336,11 +334,6 @@ def prior_from_labels(headway_labels: np.ndarray, intention_labels: np.ndarray) 
         "agg_sigma": float(logs.std()),
         "intention_prior": tuple(float(c) for c in counts / counts.sum()),
     }
-
-
-def config_json(cfg) -> str:
-    """Stable JSON of a dataclass config."""
-    return json.dumps(asdict(cfg), sort_keys=True)
 
 
 def train_path_state(out: Path) -> Path:
