@@ -95,3 +95,37 @@ def load_headway_prior(path: str | Path | None = None) -> dict:
         if key not in prior.get("lognormal", {}):
             raise ValueError(f"headway prior {path or 'bundled'} lacks lognormal.{key}; remake it with fit-headway")
     return prior
+
+
+def plot_fits(headways_s: np.ndarray, fit: dict, path: str | Path) -> Path:
+    """Histogram of time headways (s) with the three fitted densities, as the paper's Fig. 7; writes a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h = np.asarray(headways_s, dtype=np.float64)
+    h = h[np.isfinite(h) & (h > 0)]
+    lo, hi = np.quantile(h, [0.005, 0.995])
+    grid = np.linspace(lo, hi, 300)
+    ln, ga, no = fit["lognormal"], fit["gamma"], fit["normal"]
+    curves = {
+        "log-normal": stats.lognorm(ln["sigma"], 0.0, np.exp(ln["mu"])).pdf(grid),
+        "gamma": stats.gamma(ga["shape"], 0.0, ga["scale"]).pdf(grid),
+        "normal": stats.norm(no["mean"], no["std"]).pdf(grid),
+    }
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    ax.hist(h, bins=fit.get("bins", HISTOGRAM_BINS), range=(lo, hi), density=True, color="0.8", label="observed")
+    for name, pdf in curves.items():
+        key = name.replace("-", "")
+        ax.plot(grid, pdf, label=f"{name} (KL {fit[key]['kl']:.4f}, SSE {fit[key]['sse']:.3f})")
+    ax.set_xlabel("time headway (s)")
+    ax.set_ylabel("density")
+    ax.set_title(f"Time headway fits (n = {fit['n']}, median {fit['median_s']:.2f} s)")
+    ax.legend()
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

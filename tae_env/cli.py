@@ -76,12 +76,15 @@ def _cmd_stats(args: argparse.Namespace) -> int:
 
 def _cmd_fit_headway(args: argparse.Namespace) -> int:
     from generators.atomic_io import atomic_write_json
-    from generators.headway_fit import fit_headways, read_headway_column
+    from generators.headway_fit import fit_headways, plot_fits, read_headway_column
 
-    fit = fit_headways(read_headway_column(args.path))
+    headways = read_headway_column(args.path)
+    fit = fit_headways(headways)
     fit["source"] = args.source or str(args.path)
     if args.out:
         atomic_write_json(Path(args.out), fit)
+    if args.plot:
+        print(f"wrote {plot_fits(headways, fit, args.plot)}", file=sys.stderr)
     print(json.dumps(fit, indent=2, sort_keys=True))
     return 0
 
@@ -231,6 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("path", help="table with a time_headway column (s)")
     fit.add_argument("--out", help="write the fit as JSON here")
     fit.add_argument("--source", help="description of the data, stored in the JSON")
+    fit.add_argument("--plot", help="also draw the histogram and the three fits to this PNG")
     fit.set_defaults(func=_cmd_fit_headway)
 
     tg = sub.add_parser(

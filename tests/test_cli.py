@@ -29,3 +29,18 @@ def test_errors_are_reported_without_traceback(tmp_path, capsys):
     assert "scenes must be an integer >= 1" in capsys.readouterr().err
     assert main(["data", "stats", str(tmp_path)]) == 2
     assert "manifest.json is missing" in capsys.readouterr().err
+
+
+def test_fit_headway_writes_json_and_plot(tmp_path, capsys):
+    import json
+
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    table = tmp_path / "h.csv"
+    table.write_text("time_headway\n" + "\n".join(f"{v:.3f}" for v in np.exp(rng.normal(0.8, 0.3, 500))) + "\n")
+    out, png = tmp_path / "prior.json", tmp_path / "fits.png"
+    assert main(["data", "fit-headway", str(table), "--out", str(out), "--plot", str(png)]) == 0
+    fit = json.loads(out.read_text())
+    assert fit["best"] in ("lognormal", "gamma") and fit["n"] == 500
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
