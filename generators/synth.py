@@ -201,7 +201,7 @@ def simulate_scene(
         lanes = int(rng.integers(3, 5))
         net = RoadNetwork.straight_road_network(lanes, length=10000.0, speed_limit=30.0)
         road = Road(network=net, np_random=np.random.RandomState(int(rng.integers(2**31))), record_history=False)
-        count = int(rng.integers(25, 46))
+        count = int(rng.integers(25, 46))  # drawn even when overridden, so the rest of the stream is unchanged
         count = vehicles if vehicles is not None else count
         density = float(rng.uniform(0.4, 1.4))  # gap multiplier: lower is denser
         heads = rng.uniform(0.0, 40.0, size=lanes)
