@@ -1,6 +1,26 @@
 """tae-stress: closed-loop stress testing with TAE-driven highway-env traffic.
 
+Importing the package registers the Gymnasium ids ``TAE-Stress-v0`` (highway) and ``TAE-Stress-Merge-v0``
+(highway-env's merge road)::
+
+    import gymnasium as gym
+    import tae_env
+
+    env = gym.make("TAE-Stress-v0", config={"behavior": {"program": "sweep", "offset": 1.5}})
+
 The command line lives in :mod:`tae_env.cli` (``tae-stress --help``).
 """
 
+from gymnasium.envs.registration import register, registry
+
 __version__ = "0.1.0"
+
+#: Registered env ids and their entry points.
+ENV_IDS = {
+    "TAE-Stress-v0": "tae_env.env:TAEStressEnv",
+    "TAE-Stress-Merge-v0": "tae_env.env:TAEStressMergeEnv",
+}
+
+for _id, _entry in ENV_IDS.items():
+    if _id not in registry:
+        register(id=_id, entry_point=_entry)

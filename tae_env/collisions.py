@@ -1,0 +1,152 @@
+"""Vectorized geometry of vehicle outlines: collision pairs, outline distances and time-to-collision.
+
+A vehicle's outline is the rectangle of its length and width centred at its position and turned by its heading.
+All functions take arrays over vehicles; nothing loops over vehicle objects.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def corners(x: np.ndarray, y: np.ndarray, heading: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
+    """[N, 4, 2] outline corners (m), counter-clockwise from front-left in a y-right frame."""
+    c, s = np.cos(heading), np.sin(heading)
+    hl, hw = 0.5 * length, 0.5 * width
+    lx = np.array([1.0, 1.0, -1.0, -1.0])[None, :] * hl[:, None]
+    ly = np.array([-1.0, 1.0, 1.0, -1.0])[None, :] * hw[:, None]
+    px = x[:, None] + lx * c[:, None] - ly * s[:, None]
+    py = y[:, None] + lx * s[:, None] + ly * c[:, None]
+    return np.stack([px, py], axis=-1)
+
+
+def _axes(heading: np.ndarray) -> np.ndarray:
+    """[N, 2, 2] unit axes (along, across) of each outline."""
+    c, s = np.cos(heading), np.sin(heading)
+    return np.stack([np.stack([c, s], -1), np.stack([-s, c], -1)], axis=1)
+
+
+def overlap_sat(ca: np.ndarray, cb: np.ndarray, ha: np.ndarray, hb: np.ndarray) -> np.ndarray:
+    """Exact rectangle-overlap test (separating axis theorem) of pairs: corners [P, 4, 2], headings [P] -> [P] bool."""
+    axes = np.concatenate([_axes(ha), _axes(hb)], axis=1)  # [P, 4, 2]
+    pa = np.einsum("pkd,pad->pak", ca, axes)  # [P, 4 axes, 4 corners]
+    pb = np.einsum("pkd,pad->pak", cb, axes)
+    separated = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))
+    return ~separated.any(axis=1)
+
+
+def colliding_pairs(
+    x: np.ndarray,
+    y: np.ndarray,
+    heading: np.ndarray,
+    length: np.ndarray,
+    width: np.ndarray,
+    active: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Every pair of active vehicles whose outlines overlap.
+
+    Broad phase: sweep and prune along x (vehicles sorted by x; pairs closer than the largest outline diameter in
+    both x and y are candidates); exact phase: the separating-axis test on the candidates.
+
+    Returns:
+        i, j: [P] int64 vehicle rows, each pair once.
+    """
+    rows = np.flatnonzero(active)
+    empty = np.zeros(0, dtype=np.int64)
+    if len(rows) < 2:
+        return empty, empty
+    reach = float(np.hypot(length[rows], width[rows]).max())
+    order = rows[np.argsort(x[rows], kind="stable")]
+    xs, ys = x[order], y[order]
+    cand_i, cand_j = [], []
+    for k in range(1, len(order)):
+        close = (xs[k:] - xs[:-k]) < reach
+        if not close.any():
+            break
+        close &= np.abs(ys[k:] - ys[:-k]) < reach
+        cand_i.append(order[:-k][close])
+        cand_j.append(order[k:][close])
+    if not cand_i:
+        return empty, empty
+    i, j = np.concatenate(cand_i), np.concatenate(cand_j)
+    radius = 0.5 * np.hypot(length, width)
+    circle = (x[i] - x[j]) ** 2 + (y[i] - y[j]) ** 2 < (radius[i] + radius[j]) ** 2
+    i, j = i[circle], j[circle]
+    if len(i) == 0:
+        return i, j
+    ci = corners(x[i], y[i], heading[i], length[i], width[i])
+    cj = corners(x[j], y[j], heading[j], length[j], width[j])
+    hit = overlap_sat(ci, cj, heading[i], heading[j])
+    return i[hit], j[hit]
+
+
+def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance of points p [..., 2] to segments a-b [..., 2] (broadcast)."""
+    ab = b - a
+    t = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+    q = a + t[..., None] * ab
+    return np.linalg.norm(p - q, axis=-1)
+
+
+def nearest_outline(
+    row: int,
+    x: np.ndarray,
+    y: np.ndarray,
+    heading: np.ndarray,
+    length: np.ndarray,
+    width: np.ndarray,
+    active: np.ndarray,
+) -> tuple[float, int]:
+    """Smallest distance (m) between the outline of vehicle ``row`` and any other active vehicle's (0 on overlap).
+
+    Exact for the minimum: outlines are compared only for vehicles whose bounding-circle lower bound is below the
+    smallest centre distance, which is an upper bound of the answer.
+
+    Returns:
+        (distance, partner row); (inf, -1) when no other vehicle is active.
+    """
+    others = np.flatnonzero(active)
+    others = others[others != row]
+    if len(others) == 0:
+        return float("inf"), -1
+    centre = np.hypot(x[others] - x[row], y[others] - y[row])
+    radius = 0.5 * np.hypot(length, width)
+    lower = centre - radius[others] - radius[row]
+    cand = others[lower <= centre.min()]
+    c = corners(x, y, heading, length, width)
+    me = c[row]
+    ot = c[cand]  # [K, 4, 2]
+    d1 = _point_segment_distance(me[None, :, None, :], ot[:, None, :, :], np.roll(ot, -1, axis=1)[:, None, :, :])
+    d2 = _point_segment_distance(ot[:, :, None, :], me[None, None, :, :], np.roll(me, -1, axis=0)[None, None, :, :])
+    d = np.minimum(d1.min(axis=(1, 2)), d2.min(axis=(1, 2)))
+    k = len(cand)
+    overlap = overlap_sat(np.broadcast_to(me, (k, 4, 2)), ot, np.full(k, heading[row]), heading[cand])
+    d = np.where(overlap, 0.0, d)
+    best = int(np.argmin(d))
+    return float(d[best]), int(cand[best])
+
+
+def time_to_collision(
+    row: int,
+    x: np.ndarray,
+    y: np.ndarray,
+    vx: np.ndarray,
+    length: np.ndarray,
+    width: np.ndarray,
+    active: np.ndarray,
+) -> float:
+    """Smallest longitudinal time-to-collision (s) of vehicle ``row`` with any vehicle it overlaps laterally.
+
+    For each pair whose lateral extents overlap (|dy| < mean width), TTC = bumper gap / closing speed along x,
+    counted when the gap closes; ``inf`` if none closes. Vehicles ahead and behind both count.
+    """
+    dx = x - x[row]
+    dy = np.abs(y - y[row])
+    lateral = dy < 0.5 * (width + width[row])
+    gap = np.abs(dx) - 0.5 * (length + length[row])
+    closing = np.where(dx > 0, vx[row] - vx, vx - vx[row])
+    ok = active & lateral & (closing > 1e-6) & (gap > 0)
+    ok[row] = False
+    if not ok.any():
+        return float("inf")
+    return float((gap[ok] / closing[ok]).min())

@@ -1,0 +1,801 @@
+"""TAE-Stress-v0 and TAE-Stress-Merge-v0: highway-env roads whose background traffic is driven by TAE."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from highway_env import utils
+from highway_env.envs.common.abstract import AbstractEnv
+from highway_env.envs.common.action import action_factory
+from highway_env.envs.common.observation import observation_factory
+from highway_env.envs.highway_env import HighwayEnv
+from highway_env.envs.merge_env import MergeEnv
+from highway_env.road.road import Road, RoadNetwork
+from highway_env.vehicle.kinematics import Vehicle
+
+from tae_env import collisions, traffic
+from tae_env.config import INTENTIONS, validate_behavior, validate_config
+from tae_env.metrics import RECENT_LANE_CHANGE_S, EpisodeMetrics, classify_collision
+from tae_env.observation import FastKinematics
+from tae_env.road_geometry import LaneTable
+from tae_env.tae_policy import TAEPolicy, load_model
+from tae_env.traffic import EGO, IDM, TAE, HistoryBuffer, TrafficState
+from tae_env.vehicles import ArrayVehicle
+
+OBSTACLE = 3
+#: Highway road length (m); longer when the duration needs it.
+HIGHWAY_LENGTH_M = 10_000.0
+#: A lane that ends within this distance (m) makes its TAE vehicles change toward the continuing lane.
+LANE_END_WARNING_M = 150.0
+#: Merge scenario: the episode ends when the ego has passed the merge (highway-env's rule, m).
+MERGE_END_X_M = 370.0
+#: Time constant (s) with which keep-lane plans return to the lane centre.
+LANE_CENTRING_S = 1.5
+
+_ROADS: dict[tuple, tuple] = {}
+
+
+def _road_assets(key: tuple, make_network, model) -> tuple[RoadNetwork, LaneTable, TAEPolicy]:
+    """Network, lane table and TAE policy of a road, built once per process (they are static)."""
+    full_key = (*key, id(model))
+    if full_key not in _ROADS:
+        network = make_network()
+        _ROADS[full_key] = (network, LaneTable(network), TAEPolicy(model, network))
+    return _ROADS[full_key]
+
+
+def _aggressiveness_colour(score: float) -> tuple[int, int, int]:
+    """RGB from defensive (blue, score -2) through neutral (yellow, 0) to aggressive (red, +2)."""
+    t = float(np.clip((score + 2.0) / 4.0, 0.0, 1.0))
+    if t < 0.5:
+        k = t / 0.5
+        return int(60 + 195 * k), int(120 + 100 * k), int(230 - 180 * k)
+    k = (t - 0.5) / 0.5
+    return 255, int(220 - 190 * k), int(50 - 20 * k)
+
+
+class _FastObservationType:
+    """highway-env ``ObservationType`` adapter over :class:`FastKinematics`."""
+
+    def __init__(self, env: _TAEStress, config: Mapping[str, Any]) -> None:
+        self.env = env
+        self.builder = FastKinematics(config, env.config["lanes_count"])
+
+    def space(self) -> gym.spaces.Box:
+        return self.builder.space()
+
+    def observe(self) -> np.ndarray:
+        state = getattr(self.env, "state", None)
+        if state is None:
+            return np.zeros(self.space().shape, dtype=np.float32)
+        return self.builder.observe(state)
+
+
+class _TAEStress:
+    """Shared implementation of the TAE-Stress envs (mixed in before highway-env's env class)."""
+
+    SCENARIO = "highway"
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
+
+    def __init__(self, config: dict | None = None, render_mode: str | None = None) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode {render_mode!r} is not supported; use one of {self.metadata['render_modes']}"
+            )
+        cfg = validate_config(config, self.SCENARIO)
+        if cfg["torch_threads"] is not None and torch.get_num_threads() != cfg["torch_threads"]:
+            torch.set_num_threads(cfg["torch_threads"])
+        self.model, self.model_metadata = load_model(cfg["checkpoint"])
+        self.state: TrafficState | None = None
+        self._episode_behavior: dict | None = None
+        AbstractEnv.__init__(self, config=cfg, render_mode=render_mode)
+
+    # --- configuration --------------------------------------------------------------------------------------
+    @classmethod
+    def default_config(cls) -> dict:
+        from tae_env.config import default_config
+
+        base = super().default_config()  # highway-env's internal keys
+        base.update(default_config(cls.SCENARIO))
+        base.update({"controlled_vehicles": 1, "manual_control": False, "offscreen_rendering": None})
+        return base
+
+    def update_metadata(self, video_real_time_ratio: int = 2) -> None:
+        """``metadata`` is a class constant here (highway-env would mutate it)."""
+
+    def define_spaces(self) -> None:
+        obs_cfg = dict(self.config["observation"])
+        if obs_cfg.get("type") == "Kinematics":
+            self.observation_type = _FastObservationType(self, obs_cfg)
+        else:
+            self.observation_type = observation_factory(self, obs_cfg)
+        self.action_type = action_factory(self, self.config["action"])
+        self.observation_space = self.observation_type.space()
+        self.action_space = self.action_type.space()
+
+    # --- episode ---------------------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        gym.Env.reset(self, seed=seed)
+        options = dict(options or {})
+        unknown = sorted(set(options) - {"behavior", "config"})
+        if unknown:
+            raise ValueError(f"unknown reset options {unknown}; allowed: ['behavior', 'config']")
+        if "config" in options:
+            merged = {k: v for k, v in self.config.items() if k in validate_config(None, self.SCENARIO)}
+            merged.update(options["config"])
+            self.configure(validate_config(merged, self.SCENARIO))
+        self._episode_behavior = (
+            validate_behavior(options["behavior"], self.config["vehicles_count"], key="options.behavior")
+            if "behavior" in options
+            else self.config["behavior"]
+        )
+        self.time = 0.0
+        self.steps = 0
+        self.done = False
+        self.define_spaces()
+        self._reset()
+        self.define_spaces()
+        obs = self.observation_type.observe()
+        info = self._step_info()
+        info["behaviors"] = self.behaviors
+        if self.render_mode == "human":
+            self.render()
+        return obs, info
+
+    def _make_network(self) -> RoadNetwork:
+        if self.SCENARIO == "merge":
+            MergeEnv._make_road(self)
+            return self.road.network
+        length = max(HIGHWAY_LENGTH_M, 1500.0 + 45.0 * float(self.config["duration"]))
+        return RoadNetwork.straight_road_network(self.config["lanes_count"], length=length, speed_limit=30)
+
+    def _reset(self) -> None:
+        key = (self.SCENARIO, self.config["lanes_count"], float(self.config["duration"]))
+        network, self.lanes, self.policy = _road_assets(key, self._make_network, self.model)
+        self.road = Road(network=network, np_random=self.np_random, record_history=self.config["show_trajectories"])
+        if self.SCENARIO == "merge":
+            from highway_env.vehicle.objects import Obstacle
+
+            end = network.get_lane(("b", "c", 2))
+            self.road.objects.append(Obstacle(self.road, end.position(end.length, 0)))
+        self._spawn()
+        self.metrics = EpisodeMetrics(self.config["risky_distance"])
+        self.frame = 0
+        self._assign_behaviors()
+        self._replan()
+
+    def _spawn(self) -> None:
+        """Place the ego and the background vehicles in lane queues with prior-drawn time headways."""
+        rng = self.np_random
+        cfg = self.config
+        mu, sigma = self.policy.mu, self.policy.sigma
+        lt = self.lanes
+        chains = lt.chains()
+        if self.SCENARIO == "merge":
+            ego_chain = next(i for i, c in enumerate(chains) if lt.index[c[0]] == ("a", "b", 1))
+        else:
+            lane_id = cfg["initial_lane_id"]
+            ego_chain = int(lane_id) if lane_id is not None else int(rng.integers(len(chains)))
+        n_bg = int(cfg["vehicles_count"])
+        chain_of = rng.integers(len(chains), size=n_bg)
+        speeds = rng.uniform(Vehicle.DEFAULT_INITIAL_SPEEDS[0], Vehicle.DEFAULT_INITIAL_SPEEDS[1], size=n_bg)
+        u_spawn = rng.standard_normal(n_bg + 1)
+        tau = np.exp(mu + sigma * u_spawn)
+        idm = rng.random(n_bg) < cfg["idm_share"]
+        jitter = rng.uniform(0.0, 20.0, size=len(chains))
+        # queue per chain, from the back: (vehicle, is_ego); the ego sits at ego_spawn_fraction of its queue
+        speed_all = np.concatenate([[25.0], speeds])
+        gap = np.maximum(tau * speed_all, 12.0) / cfg["vehicles_density"]
+        xs = np.full(n_bg + 1, np.nan)
+        for c, chain in enumerate(chains):
+            members = list(np.flatnonzero(chain_of == c) + 1)
+            if c == ego_chain:
+                slot = int(round(cfg["ego_spawn_fraction"] * len(members)))
+                members.insert(slot, 0)
+            x = lt.x_start[chain[0]] + 10.0 + jitter[c]
+            end = lt.x_end[chain[-1]] - 80.0
+            for m in members:
+                if x > end and m != 0:
+                    continue  # the lane is full: this vehicle is not spawned
+                xs[m] = x
+                x += gap[m]
+        spawned = np.isfinite(xs)
+        if not spawned[0]:
+            raise ValueError("the ego does not fit on the road; lower vehicles_count or vehicles_density")
+        if self.SCENARIO == "highway":
+            xs -= np.nanmin(xs) - 10.0
+        rows = np.concatenate([[0], np.flatnonzero(spawned[1:]) + 1])
+        self.spawned_count = len(rows) - 1
+        obstacles = list(self.road.objects)
+        n = len(rows) + len(obstacles)
+        s = TrafficState(n)
+        chain_all = np.concatenate([[ego_chain], chain_of])
+        for r_new, r_old in enumerate(rows):
+            s.x[r_new] = xs[r_old]
+            s.y[r_new] = lt.chain_centre(chains[chain_all[r_old]], np.array([xs[r_old]]))[0]
+        s.speed[: len(rows)] = speed_all[rows]
+        s.active[: len(rows)] = True
+        s.kind[0] = EGO
+        s.kind[1 : len(rows)] = np.where(idm[rows[1:] - 1], IDM, TAE)
+        s.target_speed[: len(rows)] = speed_all[rows]
+        lane, off, on_road = lt.locate(s.x, s.y)
+        _, lane_heading = lt.centre(lane.clip(0), s.x)
+        s.heading[: len(rows)] = lane_heading[: len(rows)]
+        for k, ob in enumerate(obstacles):
+            r = len(rows) + k
+            s.x[r], s.y[r] = ob.position
+            s.heading[r] = ob.heading
+            s.length[r], s.width[r] = ob.LENGTH, ob.WIDTH
+            s.active[r] = True
+            s.kind[r] = OBSTACLE
+        s.lane, s.lane_offset, s.on_road = lane, off, on_road
+        self.state = s
+        self.spawn_u = u_spawn[rows]
+        self.lane_centre_y, _ = lt.centre(s.lane.clip(0), s.x)
+        self.last_lane_change = np.full(n, -np.inf)
+        self.history = HistoryBuffer(n)
+        self.history.backfill(s)
+
+        # ego: highway-env vehicle, row 0
+        ego_cls = self.action_type.vehicle_class
+        ego = ego_cls(self.road, np.array([s.x[0], s.y[0]]), float(s.heading[0]), float(s.speed[0]))
+        if cfg["ego_vehicle_type"] is not None:
+            try:
+                ego = utils.class_from_path(cfg["ego_vehicle_type"]).create_from(ego)
+            except (ImportError, AttributeError, ValueError) as exc:
+                raise ValueError(
+                    f"config['ego_vehicle_type'] = {cfg['ego_vehicle_type']!r} is not a highway-env vehicle class "
+                    f"path ({exc}); e.g. 'highway_env.vehicle.behavior.IDMVehicle'"
+                ) from exc
+        self.controlled_vehicles = [ego]
+        self.bg_objects = [ArrayVehicle(self.road, s, r, lt.index) for r in range(1, len(rows))]
+        self.road.vehicles = [ego, *self.bg_objects]
+        self.bg_rows = np.arange(1, len(rows))
+
+    # --- behaviors --------------------------------------------------------------------------------------------
+    def _assign_behaviors(self) -> None:
+        """Set each TAE vehicle's aggressiveness score and intention for the episode from the behavior program."""
+        s = self.state
+        spec = self._episode_behavior
+        n = s.n
+        self.u_fixed = np.full(n, np.nan)
+        self.intention = np.full(n, -1, dtype=np.int64)
+        self.intention_dir_y = np.zeros(n)  # lateral direction of a commanded lane change (-1 left, +1 right)
+        self.intention_start_y = np.zeros(n)
+        self.lane_change_active = np.zeros(n, dtype=bool)  # a commanded change found its gap and is under way
+        tae_rows = np.flatnonzero(s.kind == TAE)
+        self.program = np.array(["encode"] * n, dtype=object)
+        if len(tae_rows):
+            states, mask = self.history.ordered()
+            enc = self.policy.plan(
+                states,
+                mask,
+                np.stack([s.length, s.width], 1),
+                tae_rows,
+                np.full(len(tae_rows), np.nan),
+                np.full(len(tae_rows), -1),
+            )
+            u_enc = np.full(n, np.nan)
+            u_enc[tae_rows] = enc["u"]
+            self.u_fixed[tae_rows] = u_enc[tae_rows]  # encode: the most likely value, fixed for the episode
+            dist = np.hypot(s.x[tae_rows] - s.x[0], s.y[tae_rows] - s.y[0])
+            order = tae_rows[np.argsort(dist, kind="stable")]
+            k = len(order) if spec["affected"] == "all" else min(int(spec["affected"]), len(order))
+            chosen = order[:k]
+            self.program[chosen] = spec["program"]
+            prog = spec["program"]
+            if prog == "sweep":
+                self.u_fixed[chosen] = u_enc[chosen] - spec["offset"]  # score = -u: +offset = more aggressive
+                if spec["intention"] is not None:
+                    self.intention[chosen] = INTENTIONS.index(spec["intention"])
+            elif prog == "sample":
+                self.u_fixed[chosen] = self.spawn_u[chosen]
+                p = self.policy.intention_prior / self.policy.intention_prior.sum()
+                self.intention[chosen] = self.np_random.choice(3, size=len(chosen), p=p)
+            elif prog == "fixed":
+                values = spec["values"]
+                for i, r in enumerate(chosen):
+                    v = values[min(i, len(values) - 1)]
+                    if "headway_s" in v:
+                        self.u_fixed[r] = (math.log(v["headway_s"]) - self.policy.mu) / self.policy.sigma
+                    else:
+                        self.u_fixed[r] = -v["aggressiveness"]
+                    self.intention[r] = INTENTIONS.index(v["intention"])
+            self._start_lane_changes(tae_rows[self.intention[tae_rows] > 0], count_infeasible=True)
+        self.behaviors = self._behavior_table()
+        for obj, r in zip(self.bg_objects, self.bg_rows, strict=True):
+            obj.color = _aggressiveness_colour(-self.u_fixed[r]) if s.kind[r] == TAE else (100, 200, 255)
+
+    def _start_lane_changes(self, rows: np.ndarray, count_infeasible: bool) -> None:
+        """Check the commanded lane changes of ``rows``: infeasible ones (no lane on that side) become keep; the
+        others start once the target lane has a gap the driver accepts (see :meth:`_gaps_accepted`)."""
+        if not len(rows):
+            return
+        s = self.state
+        direction = np.where(self.intention[rows] == 1, -1.0, 1.0)
+        width = self.lanes.width[s.lane[rows].clip(0)]
+        feasible = self.lanes.lane_exists(s.x[rows] + 2.0 * s.speed[rows], self.lane_centre_y[rows] + direction * width)
+        if count_infeasible:
+            self.metrics.infeasible_intentions += int((~feasible).sum())
+        self.intention[rows[~feasible]] = 0
+        ok = rows[feasible]
+        self.intention_dir_y[ok] = direction[feasible]
+        self.intention_start_y[ok] = self.lane_centre_y[ok]
+        self.lane_change_active[ok] = False
+
+    def _gaps_accepted(self, rows: np.ndarray) -> np.ndarray:
+        """[R] bool: the lane each row wants to move to has an acceptable gap.
+
+        A driver accepts a front and a rear bumper gap of at least ``max(5 m, 0.5 * tau * v)`` with its own time
+        headway tau (s): aggressive drivers cut in closer. Vehicles within 2 m of the target lane's centre count.
+        """
+        s = self.state
+        mu, sigma = self.policy.mu, self.policy.sigma
+        target_y = self.intention_start_y[rows] + self.intention_dir_y[rows] * self.lanes.width[s.lane[rows].clip(0)]
+        tau = np.exp(mu + sigma * np.nan_to_num(self.u_fixed[rows]))
+        others = s.active & (s.kind != OBSTACLE)
+        dx = s.x[None, :] - s.x[rows, None]  # [R, N]
+        in_lane = (np.abs(s.y[None, :] - target_y[:, None]) < 2.0) & others[None, :]
+        in_lane[np.arange(len(rows)), rows] = False
+        half = 0.5 * (s.length[None, :] + s.length[rows, None])
+        front = np.where(in_lane & (dx >= 0), dx - half, np.inf).min(axis=1)
+        rear_gap = np.where(in_lane & (dx < 0), -dx - half, np.inf)
+        rear = rear_gap.min(axis=1)
+        rear_row = rear_gap.argmin(axis=1)
+        need_front = np.maximum(5.0, 0.5 * tau * s.speed[rows])
+        need_rear = np.maximum(5.0, 0.5 * tau * s.speed[rear_row])
+        return (front >= need_front) & (rear >= need_rear)
+
+    def _behavior_table(self) -> list[dict]:
+        s = self.state
+        mu, sigma = self.policy.mu, self.policy.sigma
+        out = []
+        for r in self.bg_rows:
+            entry: dict[str, Any] = {"id": int(r), "controller": "tae" if s.kind[r] == TAE else "idm"}
+            if s.kind[r] == TAE:
+                u = float(self.u_fixed[r])
+                entry.update(
+                    {
+                        "program": str(self.program[r]),
+                        "aggressiveness": -u,
+                        "headway_s": float(math.exp(mu + sigma * u)),
+                        "intention": "tae" if self.intention[r] < 0 else INTENTIONS[self.intention[r]],
+                    }
+                )
+            out.append(entry)
+        return out
+
+    # --- simulation -------------------------------------------------------------------------------------------
+    def _replan(self) -> None:
+        """One batched TAE pass for every TAE vehicle; non-finite or off-road plans fall back to IDM."""
+        s = self.state
+        self._update_intentions()
+        rows = np.flatnonzero((s.kind == TAE) & s.active & ~s.crashed)
+        s.plan_ok[:] = False
+        self.plan_time = self.time_s
+        if not len(rows):
+            return
+        pending = rows[(self.intention[rows] > 0) & ~self.lane_change_active[rows]]
+        if len(pending):
+            self.lane_change_active[pending[self._gaps_accepted(pending)]] = True
+        commanded = self.intention[rows]
+        model_intention = np.where((commanded > 0) & ~self.lane_change_active[rows], 0, commanded)
+        states, mask = self.history.ordered()
+        out = self.policy.plan(
+            states, mask, np.stack([s.length, s.width], 1), rows, self.u_fixed[rows], model_intention
+        )
+        plan = out["plan"]
+        finite = out["finite"]
+        effective = np.where(model_intention >= 0, model_intention, out["intention_probs"].argmax(axis=1))
+        keep = finite & (effective == 0)
+        if keep.any():
+            plan[keep, :, 1] = self._lane_anchored_lateral(rows[keep], plan[keep, :, 0])
+        end_ok = np.ones(len(rows), dtype=bool)
+        if finite.any():
+            end_ok[finite] = self.lanes.lane_exists(plan[finite, -1, 0], plan[finite, -1, 1])
+        ok = finite & end_ok
+        if (~finite).any():
+            self.metrics.fallbacks["non_finite_plan"] += int((~finite).sum())
+        if (finite & ~end_ok).any():
+            self.metrics.fallbacks["plan_leaves_road"] += int((finite & ~end_ok).sum())
+        good = rows[ok]
+        s.plan[good, 0, 0] = s.x[good]
+        s.plan[good, 0, 1] = s.y[good]
+        s.plan[good, 1:] = plan[ok]
+        s.plan_ok[good] = True
+        tail = (plan[ok, -1] - plan[ok, -2]) / traffic.PLAN_DT_S
+        s.target_speed[good] = np.clip(np.hypot(tail[:, 0], tail[:, 1]), 1.0, traffic.MAX_SPEED_MPS)
+
+    def _lane_anchored_lateral(self, rows: np.ndarray, plan_x: np.ndarray) -> np.ndarray:
+        """Lateral reference [R, 30] (m) of keep-lane plans: the lane centreline at the plan's x, approached from
+        the present offset with time constant ``LANE_CENTRING_S``.
+
+        TAE's decoder extrapolates the present lateral velocity; in closed loop that extrapolation compounds into
+        drift, so a keep-lane plan keeps TAE's longitudinal profile and is anchored to its lane laterally.
+        """
+        s = self.state
+        lane = np.repeat(s.lane[rows].clip(0), plan_x.shape[1])
+        centre, _ = self.lanes.centre(lane, plan_x.reshape(-1))
+        centre = centre.reshape(plan_x.shape)
+        t = np.arange(1, plan_x.shape[1] + 1) * traffic.PLAN_DT_S
+        decay = np.exp(-t / LANE_CENTRING_S)[None, :]
+        return centre + s.lane_offset[rows, None] * decay
+
+    def _update_intentions(self) -> None:
+        """Finish completed lane changes (back to keep) and start route lane changes before a lane ends."""
+        s = self.state
+        lt = self.lanes
+        active = np.flatnonzero((self.intention > 0) & s.active)
+        if len(active):
+            shift = (self.lane_centre_y[active] - self.intention_start_y[active]) * self.intention_dir_y[active]
+            done = active[shift > 2.0]
+            self.intention[done] = 0
+            self.lane_change_active[done] = False
+            self.metrics.lane_changes_done += len(done)
+        rows = np.flatnonzero((s.kind == TAE) & s.active & (s.lane >= 0) & (self.intention <= 0))
+        if len(rows):
+            lane = s.lane[rows]
+            ends = (lt.successor[lane] < 0) & (lt.x_end[lane] < lt.road_end_x - 1.0)
+            soon = ends & (lt.x_end[lane] - s.x[rows] < LANE_END_WARNING_M)
+            side = np.where(lt.left[lane] >= 0, 1, np.where(lt.right[lane] >= 0, 2, 0))
+            go = rows[soon & (side > 0)]
+            if len(go):
+                self.intention[go] = side[soon & (side > 0)]
+                self._start_lane_changes(go, count_infeasible=False)
+
+    @property
+    def time_s(self) -> float:
+        return self.frame / self.config["simulation_frequency"]
+
+    def _simulate(self, action=None) -> None:
+        cfg = self.config
+        sim = cfg["simulation_frequency"]
+        frames = int(round(sim / cfg["policy_frequency"]))
+        replan_frames = int(round(cfg["replan_interval"] * sim))
+        history_every = sim // 10
+        dt = 1.0 / sim
+        s = self.state
+        ego = self.vehicle
+        for k in range(frames):
+            if self.frame % replan_frames == 0 and self.frame > 0:
+                self._replan()
+            if k == 0 and action is not None:
+                self.action_type.act(action)
+            else:
+                ego.act()
+            ego.step(dt)
+            self._step_background(dt)
+            s.x[0], s.y[0] = ego.position
+            s.heading[0], s.speed[0] = ego.heading, ego.speed
+            self.frame += 1
+            self._update_lanes()
+            if self.frame % history_every == 0:
+                self.history.record(s)
+                self._sample_headways()
+            self._check_collisions()
+            self._ego_metrics(dt)
+            self.steps += 1
+            if ego.crashed:
+                # keep simulating the frames of this step (highway-env does), the ego brakes to a stop
+                pass
+            if k < frames - 1:
+                self._automatic_rendering()
+        self.enable_auto_render = False
+
+    def _step_background(self, dt: float) -> None:
+        s = self.state
+        bg = np.flatnonzero(s.active & (s.kind != EGO) & (s.kind != OBSTACLE))
+        if not len(bg):
+            return
+        lead, gap = traffic.leaders(s)
+        tracked = bg[(s.kind[bg] == TAE) & s.plan_ok[bg]]
+        if len(tracked):
+            t = (self.frame - round(self.plan_time * self.config["simulation_frequency"])) * dt
+            s.accel[tracked], s.steering[tracked] = traffic.track_plans(s, tracked, t, dt)
+        idm = bg[~((s.kind[bg] == TAE) & s.plan_ok[bg])]
+        if len(idm):
+            s.accel[idm] = traffic.idm_acceleration(s, lead, gap)[idm]
+            _, lane_heading = self.lanes.centre(s.lane[idm].clip(0), s.x[idm])
+            s.steering[idm] = traffic.lane_keeping_steering(s, idm, lane_heading)
+        traffic.bicycle_step(s, bg, dt)
+        bg_tae = bg[s.kind[bg] == TAE]
+        self.metrics.tae_designated_steps += len(bg_tae)
+        self.metrics.tae_steps += int(s.plan_ok[bg_tae].sum())
+
+    def _update_lanes(self) -> None:
+        s = self.state
+        lane, off, on_road = self.lanes.locate(s.x, s.y)
+        moving = s.kind != OBSTACLE
+        s.lane = np.where(moving, lane, s.lane)
+        s.lane_offset = np.where(moving, off, s.lane_offset)
+        s.on_road = np.where(moving, on_road, s.on_road)
+        centre, _ = self.lanes.centre(s.lane.clip(0), s.x)
+        changed = moving & (np.abs(centre - self.lane_centre_y) > 2.0)
+        self.last_lane_change[changed] = self.time_s
+        self.lane_centre_y = centre
+        bg = s.active & (s.kind != EGO) & (s.kind != OBSTACLE)
+        self.metrics.background_steps += int(bg.sum())
+        self.metrics.offroad_steps += int((bg & ~s.on_road).sum())
+        exited = bg & (s.x > self.lanes.road_end_x - 1.0)
+        if exited.any():
+            s.active[exited] = False
+            gone = {int(r) for r in np.flatnonzero(exited)}
+            self.road.vehicles = [v for v in self.road.vehicles if getattr(v, "_row", -1) not in gone]
+
+    def _lateral_speed(self) -> np.ndarray:
+        s = self.state
+        _, lane_heading = self.lanes.centre(s.lane.clip(0), s.x)
+        return s.speed * np.sin(s.heading - lane_heading)
+
+    def _sample_headways(self) -> None:
+        s = self.state
+        rows = np.flatnonzero((s.kind == TAE) & s.active & ~s.crashed)
+        if not len(rows):
+            return
+        lead, gap = traffic.leaders(s)
+        lead, gap = lead[rows], gap[rows]
+        has = lead >= 0
+        rows, lead, gap = rows[has], lead[has], gap[has]
+        front_gap = gap + s.length[lead]  # bumper gap + leader length = front-to-front
+        v = s.speed[rows]
+        hw = front_gap / np.maximum(v, 0.5)
+        steady = (
+            (v >= 3.0)
+            & (hw < 6.0)
+            & (np.abs(v - s.speed[lead]) <= 2.0)
+            & (np.abs(s.accel[rows]) <= 1.5)
+            & (np.abs(self._lateral_speed()[rows]) < 0.3)
+        )
+        self.metrics.add_headways(hw[steady])
+
+    def _check_collisions(self) -> None:
+        s = self.state
+        i, j = collisions.colliding_pairs(s.x, s.y, s.heading, s.length, s.width, s.active)
+        if not len(i):
+            return
+        lat = None
+        for a, b in zip(i.tolist(), j.tolist(), strict=True):
+            pair = (min(a, b), max(a, b))
+            if 0 in pair:
+                if self.metrics.collision is None:
+                    other = pair[1]
+                    if s.kind[other] == OBSTACLE:
+                        kind, fault = "obstacle", 0
+                    else:
+                        lat = self._lateral_speed() if lat is None else lat
+                        recent = (self.time_s - self.last_lane_change) < RECENT_LANE_CHANGE_S
+                        kind, fault = classify_collision(0, other, s.x, s.y, lat, recent, s.width)
+                    self.metrics.collision = {
+                        "partner": other,
+                        "type": kind,
+                        "at_fault": fault == 0,
+                        "time_s": self.time_s,
+                    }
+                self.vehicle.crashed = True
+                s.crashed[pair[1]] = s.kind[pair[1]] != OBSTACLE
+            elif pair not in self.metrics.background_pairs:
+                if OBSTACLE in (s.kind[a], s.kind[b]):
+                    kind = "obstacle"
+                else:
+                    lat = self._lateral_speed() if lat is None else lat
+                    recent = (self.time_s - self.last_lane_change) < RECENT_LANE_CHANGE_S
+                    kind, _ = classify_collision(a, b, s.x, s.y, lat, recent, s.width)
+                self.metrics.background_pairs.add(pair)
+                self.metrics.background_collision_types[kind] += 1
+                for r in pair:
+                    s.crashed[r] = s.kind[r] != OBSTACLE
+        s.crashed[0] = self.vehicle.crashed
+
+    def _ego_metrics(self, dt: float) -> None:
+        s = self.state
+        m = self.metrics
+        d, _ = collisions.nearest_outline(0, s.x, s.y, s.heading, s.length, s.width, s.active)
+        m.min_distance = min(m.min_distance, d)
+        ttc = collisions.time_to_collision(0, s.x, s.y, s.vx, s.length, s.width, s.active)
+        m.min_ttc = min(m.min_ttc, ttc)
+        m.frames += 1
+        m.ego_distance_m += float(s.speed[0]) * dt
+        m.ego_speed_sum += float(s.speed[0])
+        if not s.on_road[0]:
+            m.ego_offroad_steps += 1
+
+    # --- gym API ----------------------------------------------------------------------------------------------
+    def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
+        if self.state is None:
+            raise RuntimeError("call reset() before step()")
+        crashed_before = self.vehicle.crashed
+        self.time += 1.0 / self.config["policy_frequency"]
+        self._simulate(action)
+        obs = self.observation_type.observe()
+        reward = float(self._reward(action))
+        if self.vehicle.crashed and not crashed_before:
+            reward -= self.config["collision_penalty"]
+        terminated = self._is_terminated()
+        truncated = self._is_truncated()
+        info = self._step_info()
+        info["rewards"] = self._rewards(action)
+        if terminated or truncated:
+            info["episode_metrics"] = self.episode_metrics()
+        if self.render_mode == "human":
+            self.render()
+        return obs, reward, terminated, truncated, info
+
+    def _is_terminated(self) -> bool:
+        ego = self.vehicle
+        off = self.config["offroad_terminal"] and not bool(self.state.on_road[0])
+        passed = self.SCENARIO == "merge" and float(ego.position[0]) > MERGE_END_X_M
+        return bool(ego.crashed or off or passed)
+
+    def _is_truncated(self) -> bool:
+        return bool(self.time >= self.config["duration"] - 1e-9)
+
+    def _step_info(self) -> dict:
+        m = self.metrics
+        col = m.collision or {}
+        return {
+            "speed": float(self.state.speed[0]),
+            "crashed": bool(self.vehicle.crashed),
+            "at_fault": bool(col.get("at_fault", False)),
+            "collision_type": col.get("type"),
+            "risky": m.risky,
+            "min_distance": float(m.min_distance),
+            "min_ttc": float(m.min_ttc),
+            "background_collisions": len(m.background_pairs),
+            "time_s": self.time_s,
+        }
+
+    def episode_metrics(self) -> dict:
+        """The episode's metrics so far (the final step's ``info['episode_metrics']``)."""
+        out = self.metrics.summary(self.behaviors, np.arange(self.state.n))
+        out["vehicles_spawned"] = self.spawned_count
+        return out
+
+    # --- rendering ----------------------------------------------------------------------------------------------
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            gym.logger.warn('render() without a render mode; make the env with render_mode="rgb_array"')
+            return None
+        from highway_env.envs.common.graphics import EnvViewer
+
+        if self.viewer is None:
+            self.viewer = EnvViewer(self)
+        self.enable_auto_render = True
+        self.viewer.display()
+        if self.config["show_plans"] and self.state is not None:
+            self._draw_plans()
+        if not self.viewer.offscreen:
+            self.viewer.handle_events()
+        if self.render_mode == "rgb_array":
+            return self.viewer.get_image()
+        return None
+
+    def _draw_plans(self) -> None:
+        import pygame
+
+        surface = self.viewer.sim_surface
+        s = self.state
+        for obj, r in zip(self.bg_objects, self.bg_rows, strict=True):
+            if not (s.active[r] and s.plan_ok[r]):
+                continue
+            pts = [surface.vec2pix(p) for p in s.plan[r, ::3]]
+            pygame.draw.lines(surface, obj.color or (200, 200, 200), False, pts, 2)
+        if not self.viewer.offscreen:
+            self.viewer.screen.blit(surface, (0, 0))
+
+    # --- pickling -------------------------------------------------------------------------------------------------
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        for k in ("viewer", "_record_video_wrapper", "model", "policy"):
+            state[k] = None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.model, self.model_metadata = load_model(self.config["checkpoint"])
+        key = (self.SCENARIO, self.config["lanes_count"], float(self.config["duration"]))
+        if self.road is not None:
+            _, _, self.policy = _road_assets(key, lambda: self.road.network, self.model)
+
+
+class TAEStressEnv(_TAEStress, HighwayEnv):
+    """TAE-Stress-v0: a highway whose background vehicles are driven by TAE, with controllable behaviors.
+
+    ## Description
+    A straight multi-lane highway (highway-env's road). The background vehicles are replanned every
+    ``replan_interval`` seconds (0.5 s) by one batched pass of TAE, the behavior-aware adversarial autoencoder, from a
+    10 Hz history of every vehicle, their neighbours and the lane graph; a tracking controller with feedforward and
+    feedback follows each 3 s plan through the kinematic bicycle model. Each vehicle's behavior latents (an
+    aggressiveness score in prior-sigma units, higher = shorter time headway, and an intention keep / left / right)
+    are set for the episode by a behavior program. A share ``idm_share`` of the vehicles is driven by IDM instead.
+
+    ## Action Space
+    highway-env's ``DiscreteMetaAction`` (default, ``Discrete(5)``: LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER) or
+    ``ContinuousAction`` (``Box(-1, 1, (2,))``: acceleration, steering). With ``ego_vehicle_type`` set (e.g.
+    ``"highway_env.vehicle.behavior.IDMVehicle"``) the ego drives itself and the action is ignored.
+
+    ## Observation Space
+    Kinematics (default): ``Box(-1, 1, (5, 5), float32)``, rows ego then the 4 nearest vehicles ahead within 200 m,
+    features presence, x, y, vx, vy (others relative to the ego), normalized as highway-env does. Options
+    ``features`` (presence, x, y, vx, vy, heading, cos_h, sin_h), ``vehicles_count``, ``features_range``,
+    ``absolute``, ``see_behind``. Other highway-env observation types are passed to highway-env.
+
+    ## Rewards
+    highway-env's highway reward (collision, right lane, high speed; normalized to [0, 1] and multiplied by
+    on-road), minus ``collision_penalty`` (1.0) on the step the ego crashes: in [-1, 1] by default.
+
+    ## Starting State
+    Vehicles are queued in random lanes with speeds U(23, 25) m/s and front-to-front gaps of time headways drawn from
+    TAE's log-normal prior (divided by ``vehicles_density``); the ego starts at ``ego_spawn_fraction`` of its lane's
+    queue at 25 m/s. Histories start as constant-velocity extrapolations.
+
+    ## Episode End
+    Terminated when the ego crashes or, with ``offroad_terminal`` (default True), leaves the road. Truncated at
+    ``duration`` seconds (40).
+
+    ## Arguments
+    ``gym.make("TAE-Stress-v0", config={...}, render_mode=None | "rgb_array" | "human")``. highway-env keys:
+    observation, action, simulation_frequency (10 Hz, a multiple of 10), policy_frequency (1 Hz), duration,
+    lanes_count (4), vehicles_count (50), vehicles_density, initial_lane_id, collision_reward, right_lane_reward,
+    high_speed_reward, lane_change_reward, reward_speed_range, normalize_reward, offroad_terminal, screen_width,
+    screen_height, centering_position, scaling, show_trajectories, render_agent, real_time_rendering. Own keys:
+    ``behavior`` (a program name or ``{"program": "sample" | "encode" | "sweep" | "fixed", "offset": sigma (sweep),
+    "intention": None | "keep" | "left" | "right" (sweep), "values": [{"headway_s" or "aggressiveness",
+    "intention"}, ...] (fixed, nearest to the ego first), "affected": "all" | k}``; override per episode with
+    ``reset(options={"behavior": ...})``), checkpoint, replan_interval, idm_share, ego_vehicle_type,
+    ego_spawn_fraction, collision_penalty, risky_distance (0.5 m), show_plans, torch_threads. Unknown keys and bad
+    values raise ``ValueError``.
+
+    Programs: ``sample`` draws each vehicle's aggressiveness from the prior and its intention from the training
+    data's class frequencies; ``encode`` keeps TAE's most likely values (encoded at reset; intentions re-encoded
+    at every replan); ``sweep`` adds ``offset`` sigma to the encoded aggressiveness and optionally forces an
+    intention; ``fixed`` sets explicit values. Commanded lane changes end (back to keep) when done; infeasible ones
+    (no lane on that side) become keep and are counted. Vehicles whose lane ends change toward the continuing lane.
+
+    Every step's ``info`` has ``crashed``, ``risky``, ``min_distance`` (m), ``min_ttc`` (s), ``at_fault``,
+    ``collision_type`` and ``background_collisions`` so far; the reset info has ``behaviors`` (per vehicle), and
+    the final step's info ``episode_metrics`` (see :mod:`tae_env.metrics` for the rules).
+
+    ## Version History
+    * v0: initial version (bundled TAE ``generators/data/tae_default.safetensors``).
+    """
+
+    SCENARIO = "highway"
+
+    def _create_road(self) -> None:  # highway-env hook, unused: roads are built in _reset
+        raise NotImplementedError
+
+
+class TAEStressMergeEnv(_TAEStress, MergeEnv):
+    """TAE-Stress-Merge-v0: highway-env's merge road (two main lanes and an access ramp) with TAE traffic.
+
+    Same as TAE-Stress-v0 (see :class:`TAEStressEnv`) except: the road is highway-env's merge road with its
+    obstacle at the end of the merging lane; vehicles queue on the two main lanes and the ramp (10 by default;
+    those that do not fit are not spawned, see ``episode_metrics['vehicles_spawned']``); the reward is highway-env's
+    merge reward (with the altruistic merging-speed term over TAE vehicles on the merging lane) minus the
+    collision penalty; the episode also terminates when the ego has passed x = 370 m (highway-env's rule); the
+    duration is 20 s; vehicles leaving the end of the road are removed.
+
+    ## Version History
+    * v0: initial version.
+    """
+
+    SCENARIO = "merge"
+
+    def _rewards(self, action) -> dict[str, float]:
+        s = self.state
+        scaled_speed = utils.lmap(self.vehicle.speed, self.config["reward_speed_range"], [0, 1])
+        merge_lane = self.lanes.index.index(("b", "c", 2))
+        on_merge = (s.kind == TAE) & s.active & (s.lane == merge_lane)
+        merging = float(np.sum((s.target_speed[on_merge] - s.speed[on_merge]) / s.target_speed[on_merge]))
+        return {
+            "collision_reward": float(self.vehicle.crashed),
+            "right_lane_reward": float(self.vehicle.lane_index[2]),
+            "high_speed_reward": float(scaled_speed),
+            "lane_change_reward": float(action in (0, 2)) if np.ndim(action) == 0 else 0.0,
+            "merging_speed_reward": merging,
+        }

@@ -1,0 +1,125 @@
+"""Safety metrics of an episode: collisions with their type and fault, distances, TTC, headways, control share.
+
+**Collision type and fault** (decided at the frame of first contact of a pair, from the pair's lateral motion
+relative to the lane direction; a vehicle is *changing lanes* when it changed lane in the last
+``RECENT_LANE_CHANGE_S`` seconds or moves laterally toward the other faster than ``LATERAL_MOTION_MPS``):
+
+1. exactly one vehicle is changing lanes toward the other: ``cut-in`` if it is ahead of the other (its centre is
+   further along x), else ``side-swipe``; the lane changer is at fault;
+2. both are changing toward each other: ``side-swipe``; the one with the larger lateral speed toward the other is at
+   fault;
+3. neither: ``rear-end`` if their lateral offset is under half their mean width (one is behind the other), the rear
+   vehicle at fault; otherwise ``side-swipe`` with the vehicle drifting faster toward the other at fault.
+
+**Risky**: the minimum outline distance between the ego and any vehicle fell under ``risky_distance`` (0.5 m, the
+paper's definition). **TTC**: longitudinal, for vehicles whose lateral extents overlap the ego's.
+**Time headway** (s, TAE vehicles while following, sampled at 10 Hz): front-to-front distance to the leader divided
+by the follower's speed, counted when the follower is steady following (speed >= 3 m/s, headway < 6 s, speed
+difference <= 2 m/s, |acceleration| <= 1.5 m/s^2, not changing lanes), as in the dataset's labels.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+
+RECENT_LANE_CHANGE_S = 2.0
+LATERAL_MOTION_MPS = 0.3
+HEADWAY_BINS_S = np.linspace(0.0, 6.0, 61)
+
+
+def classify_collision(
+    a: int,
+    b: int,
+    x: np.ndarray,
+    y: np.ndarray,
+    lateral_speed: np.ndarray,
+    changed_recently: np.ndarray,
+    width: np.ndarray,
+) -> tuple[str, int]:
+    """Collision type and the row at fault for the colliding pair (a, b); see the module docstring.
+
+    ``lateral_speed`` [N] is each row's speed across its lane (m/s, + = right); ``changed_recently`` [N] bool.
+    """
+    toward_a = lateral_speed[a] * np.sign(y[b] - y[a])
+    toward_b = lateral_speed[b] * np.sign(y[a] - y[b])
+    changing_a = bool(changed_recently[a] or toward_a > LATERAL_MOTION_MPS)
+    changing_b = bool(changed_recently[b] or toward_b > LATERAL_MOTION_MPS)
+    if changing_a != changing_b:
+        changer, other = (a, b) if changing_a else (b, a)
+        return ("cut-in" if x[changer] > x[other] else "side-swipe"), changer
+    if changing_a and changing_b:
+        return "side-swipe", (a if toward_a >= toward_b else b)
+    if abs(y[a] - y[b]) < 0.25 * (width[a] + width[b]):
+        return "rear-end", (a if x[a] < x[b] else b)
+    return "side-swipe", (a if toward_a >= toward_b else b)
+
+
+class EpisodeMetrics:
+    """Accumulates the metrics of one episode (ego = row 0)."""
+
+    def __init__(self, risky_distance: float) -> None:
+        self.risky_distance = risky_distance
+        self.crashed = False
+        self.collision: dict | None = None
+        self.min_distance = float("inf")
+        self.min_ttc = float("inf")
+        self.background_pairs: set[tuple[int, int]] = set()
+        self.background_collision_types: Counter = Counter()
+        self.offroad_steps = 0  # background vehicle-frames off the lanes
+        self.background_steps = 0
+        self.ego_offroad_steps = 0
+        self.tae_steps = 0  # vehicle-frames of TAE vehicles following a TAE plan
+        self.tae_designated_steps = 0  # vehicle-frames of vehicles designated TAE
+        self.fallbacks: Counter = Counter()  # vehicle-intervals that fell back to IDM, by reason
+        self.infeasible_intentions = 0
+        self.lane_changes_done = 0
+        self.headway_counts = np.zeros(len(HEADWAY_BINS_S) - 1, dtype=np.int64)
+        self.headway_sum = 0.0
+        self.headway_n = 0
+        self.frames = 0
+        self.ego_distance_m = 0.0
+        self.ego_speed_sum = 0.0
+
+    @property
+    def risky(self) -> bool:
+        return self.min_distance < self.risky_distance
+
+    def add_headways(self, headways: np.ndarray) -> None:
+        """Record steady-following time headways (s) of TAE vehicles at one 10 Hz sample."""
+        if len(headways):
+            self.headway_counts += np.histogram(headways, HEADWAY_BINS_S)[0]
+            self.headway_sum += float(headways.sum())
+            self.headway_n += len(headways)
+
+    def summary(self, behaviors: list[dict], ids: np.ndarray) -> dict:
+        """The ``episode_metrics`` dict (JSON-safe except ``inf`` floats)."""
+        col = self.collision or {}
+        partner = col.get("partner")
+        return {
+            "collision": self.collision is not None,
+            "at_fault": bool(col.get("at_fault", False)),
+            "collision_type": col.get("type"),
+            "collision_partner": None if partner is None else int(ids[partner]),
+            "collision_time_s": col.get("time_s"),
+            "risky": self.risky,
+            "min_distance": self.min_distance,
+            "min_ttc": self.min_ttc,
+            "background_collisions": len(self.background_pairs),
+            "background_collision_types": dict(self.background_collision_types),
+            "offroad_steps": self.offroad_steps,
+            "offroad_share": self.offroad_steps / max(self.background_steps, 1),
+            "ego_offroad_steps": self.ego_offroad_steps,
+            "tae_control_share": self.tae_steps / max(self.tae_designated_steps, 1),
+            "fallbacks": dict(self.fallbacks),
+            "infeasible_intentions": self.infeasible_intentions,
+            "lane_changes_done": self.lane_changes_done,
+            "mean_time_headway": self.headway_sum / self.headway_n if self.headway_n else float("nan"),
+            "time_headway_samples": self.headway_n,
+            "time_headway_hist": {"bins_s": HEADWAY_BINS_S.tolist(), "counts": self.headway_counts.tolist()},
+            "ego_distance_m": self.ego_distance_m,
+            "ego_mean_speed_mps": self.ego_speed_sum / max(self.frames, 1),
+            "frames": self.frames,
+            "behaviors": behaviors,
+        }

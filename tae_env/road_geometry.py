@@ -1,0 +1,115 @@
+"""Array view of a highway-env road: lane centrelines as functions of x, and vectorized lane lookup.
+
+Every lane of the roads used here (highway-env's straight roads and its merge road) runs along +x, so each lane is
+stored as a centreline y(x) sampled every ``SAMPLE_M`` metres. Locating all vehicles is then one interpolation per
+lane, not a call per vehicle.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SAMPLE_M = 2.0
+
+
+class LaneTable:
+    """Centrelines of all lanes of a road network.
+
+    Attributes:
+        index: highway-env lane index ``(from, to, id)`` of each lane number.
+        x, y, heading: per lane, [S] samples of the centreline (m, m, rad), x increasing.
+        x_start, x_end: [L] x range of each lane (m).
+        width: [L] lane widths (m).
+        successor: [L] lane number continuing each lane (-1 = the lane ends).
+        left, right: [L] neighbouring lane numbers on the same road segment (-1 = none).
+    """
+
+    def __init__(self, network) -> None:
+        self.index: list[tuple] = []
+        xs, ys, hs, widths = [], [], [], []
+        for _from, tos in network.graph.items():
+            for _to, lanes in tos.items():
+                for i, lane in enumerate(lanes):
+                    n = max(2, int(np.ceil(lane.length / SAMPLE_M)) + 1)
+                    s = np.linspace(0.0, lane.length, n)
+                    pts = np.array([lane.position(v, 0.0) for v in s])
+                    if np.any(np.diff(pts[:, 0]) <= 0):
+                        raise ValueError(f"lane {(_from, _to, i)} does not run along +x; TAE-Stress roads must")
+                    xs.append(pts[:, 0])
+                    ys.append(pts[:, 1])
+                    hs.append(np.array([lane.heading_at(v) for v in s]))
+                    widths.append(lane.width_at(0.0))
+                    self.index.append((_from, _to, i))
+        self.x, self.y, self.heading = xs, ys, hs
+        self.n_lanes = len(xs)
+        self.x_start = np.array([x[0] for x in xs])
+        self.x_end = np.array([x[-1] for x in xs])
+        self.width = np.array(widths, dtype=float)
+        number = {idx: k for k, idx in enumerate(self.index)}
+        self.successor = np.full(self.n_lanes, -1, dtype=np.int64)
+        self.left = np.full(self.n_lanes, -1, dtype=np.int64)
+        self.right = np.full(self.n_lanes, -1, dtype=np.int64)
+        for k, (_from, _to, i) in enumerate(self.index):
+            for j, (f2, _t2, _i2) in enumerate(self.index):
+                if f2 == _to and abs(self.x_start[j] - self.x_end[k]) < 1.0 and abs(ys[j][0] - ys[k][-1]) < 1.0:
+                    self.successor[k] = j
+            self.left[k] = number.get((_from, _to, i - 1), -1)
+            self.right[k] = number.get((_from, _to, i + 1), -1)
+        self.road_end_x = float(self.x_end.max())
+
+    def centre(self, lane: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Centreline y (m) and heading (rad) of lanes ``lane`` [N] at ``x`` [N]."""
+        y = np.zeros(len(x))
+        h = np.zeros(len(x))
+        for k in np.unique(lane):
+            sel = lane == k
+            y[sel] = np.interp(x[sel], self.x[k], self.y[k])
+            h[sel] = np.interp(x[sel], self.x[k], self.heading[k])
+        return y, h
+
+    def locate(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Nearest lane of each point.
+
+        Args:
+            x, y: [N] positions (m).
+
+        Returns:
+            lane [N] (-1 where no lane covers x), signed lateral offset [N] from its centreline (m, + = right),
+            and on_road [N] (the point lies within a lane's width).
+        """
+        best = np.full(len(x), np.inf)
+        lane = np.full(len(x), -1, dtype=np.int64)
+        offset = np.zeros(len(x))
+        for k in range(self.n_lanes):
+            inside = (x >= self.x_start[k]) & (x <= self.x_end[k])
+            d = y - np.interp(x, self.x[k], self.y[k])
+            better = inside & (np.abs(d) < best)
+            best = np.where(better, np.abs(d), best)
+            offset = np.where(better, d, offset)
+            lane = np.where(better, k, lane)
+        on_road = (lane >= 0) & (best <= 0.5 * self.width[lane.clip(0)] + 1e-9)
+        return lane, offset, on_road
+
+    def lane_exists(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """[N] bool: some lane centreline lies within half a lane width of (x, y)."""
+        _, _, on_road = self.locate(x, y)
+        return on_road
+
+    def chains(self) -> list[list[int]]:
+        """Maximal successor chains of lanes starting at lanes without a predecessor (the spawn lanes)."""
+        has_pre = np.zeros(self.n_lanes, dtype=bool)
+        has_pre[self.successor[self.successor >= 0]] = True
+        out = []
+        for k in np.flatnonzero(~has_pre):
+            chain = [int(k)]
+            while self.successor[chain[-1]] >= 0 and len(chain) <= self.n_lanes:
+                chain.append(int(self.successor[chain[-1]]))
+            out.append(chain)
+        return out
+
+    def chain_centre(self, chain: list[int], x: np.ndarray) -> np.ndarray:
+        """Centreline y (m) of a lane chain at ``x`` [N]."""
+        cx = np.concatenate([self.x[k] for k in chain])
+        cy = np.concatenate([self.y[k] for k in chain])
+        order = np.argsort(cx, kind="stable")
+        return np.interp(x, cx[order], cy[order])

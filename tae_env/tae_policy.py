@@ -1,0 +1,117 @@
+"""TAE as the background traffic policy: one batched encode + decode for all TAE vehicles of a scene.
+
+The policy sees arrays (10 Hz histories of every vehicle, sizes, the road's lane graph) and returns 3 s plans in the
+world frame. The behavior latents (aggressiveness score ``u`` of ln tau and intention) come from the episode's
+behavior program; the remaining latents are TAE's most likely values for the current context.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from generators.lane_graph import from_highway_network
+from generators.tae import TAE, encode_lane_graph, scene_context
+
+#: Lane-graph nodes farther than this beyond the targets' x range are left out of a replan (m).
+LANE_CROP_M = 70.0
+
+_MODELS: dict[str, tuple[TAE, dict]] = {}
+
+
+def load_model(checkpoint: str | Path | None) -> tuple[TAE, dict]:
+    """The TAE of ``checkpoint`` (None = bundled default), loaded once per process and shared read-only."""
+    from generators.model_store import default_checkpoint_path, load
+
+    key = str(Path(checkpoint).resolve()) if checkpoint else str(default_checkpoint_path())
+    if key not in _MODELS:
+        model, meta = load(key)
+        if model.vanilla:
+            raise ValueError(
+                f"checkpoint {key} is a vanilla AAE without behavior latents; TAE-Stress needs a TAE checkpoint "
+                "(train one with `tae-stress train-generator --variant tae`)"
+            )
+        model.eval()
+        for p in model.parameters():
+            p.requires_grad_(False)
+        _MODELS[key] = (model, meta)
+    return _MODELS[key]
+
+
+class TAEPolicy:
+    """Batched TAE planner for one road.
+
+    Args:
+        model: a trained TAE (eval mode).
+        network: the highway-env road network the vehicles drive on; its lane graph is encoded once.
+    """
+
+    def __init__(self, model: TAE, network) -> None:
+        self.model = model
+        graph, _ = from_highway_network(network)
+        nodes = torch.as_tensor(graph.nodes, dtype=torch.float32)
+        rel = torch.as_tensor(graph.node_rel, dtype=torch.long)
+        self.lane_nodes = nodes
+        self.lane_x = graph.nodes[:, 0]
+        self.lane_feats = encode_lane_graph(model, nodes, rel)
+        self.mu = float(model.cfg.agg_mu)
+        self.sigma = float(model.cfg.agg_sigma)
+        self.intention_prior = np.asarray(model.cfg.intention_prior, dtype=float)
+
+    @torch.inference_mode()
+    def plan(
+        self,
+        states: np.ndarray,
+        mask: np.ndarray,
+        sizes: np.ndarray,
+        targets: np.ndarray,
+        u_fixed: np.ndarray,
+        intention: np.ndarray,
+    ) -> dict[str, np.ndarray]:
+        """Encode and decode all ``targets`` in one pass.
+
+        Args:
+            states: [V, 20, 5] world-frame x, y (m), vx, vy (m/s), heading (rad), oldest first; mask: [V, 20].
+            sizes: [V, 2] length, width (m).
+            targets: [B] rows to plan.
+            u_fixed: [B] standard score of ln tau to decode with (NaN = TAE's encoded value).
+            intention: [B] int, 0 keep / 1 left / 2 right forced as one-hot, -1 = TAE's encoded probabilities.
+
+        Returns:
+            ``plan`` [B, 30, 2] world positions every 0.1 s (m), ``u`` [B] encoded score of ln tau,
+            ``intention_probs`` [B, 3], ``finite`` [B] bool (the plan has no NaN or inf).
+        """
+        st = torch.as_tensor(states, dtype=torch.float32)
+        tgt = torch.as_tensor(targets, dtype=torch.long)
+        tx = states[targets, -1, 0]
+        sel = np.flatnonzero((self.lane_x >= tx.min() - LANE_CROP_M) & (self.lane_x <= tx.max() + LANE_CROP_M))
+        sel_t = torch.as_tensor(sel, dtype=torch.long)
+        m = self.model
+        x, lead = scene_context(
+            m,
+            st,
+            torch.as_tensor(mask),
+            torch.as_tensor(sizes, dtype=torch.float32),
+            self.lane_nodes[sel_t],
+            None,
+            tgt,
+            lane_feats=self.lane_feats[sel_t],
+        )
+        enc = m.encode_features(x, lead)
+        u_enc = enc["u"][:, 0]
+        uf = torch.as_tensor(u_fixed, dtype=torch.float32)
+        u = torch.where(torch.isnan(uf), u_enc, uf).unsqueeze(-1)
+        forced = torch.as_tensor(intention, dtype=torch.long)
+        onehot = torch.nn.functional.one_hot(forced.clamp(min=0), 3).to(torch.float32)
+        z_int = torch.where((forced >= 0).unsqueeze(-1), onehot, enc["z_int"])
+        rel = m.decode({"z_int": z_int, "u": u, "z_gauss": enc["z_gauss"]}, x, lead)
+        plan = rel.numpy().astype(np.float64) + states[targets, -1, None, :2]
+        finite = np.isfinite(plan).all(axis=(1, 2)) & np.isfinite(u_enc.numpy())
+        return {
+            "plan": plan,
+            "u": u_enc.numpy().astype(np.float64),
+            "intention_probs": enc["z_int"].numpy().astype(np.float64),
+            "finite": finite,
+        }

@@ -1,0 +1,202 @@
+"""Array state and dynamics of all vehicles: kinematic bicycle model, plan-tracking controller, IDM, history buffer.
+
+Row 0 is the ego (moved by highway-env, copied in each frame); the other rows are background vehicles moved here.
+Every function works on whole arrays; nothing loops over vehicles.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+EGO, TAE, IDM = 0, 1, 2
+#: Kinematic limits of background vehicles.
+MAX_STEERING_RAD = 0.35
+MAX_ACCEL_MPS2 = 4.0
+MAX_BRAKE_MPS2 = 8.0
+MAX_SPEED_MPS = 40.0
+#: Plan sampling step (s), as TAE's 10 Hz output.
+PLAN_DT_S = 0.1
+#: Tracking-controller gains: speed (1/s), position along the track (1/s^2), heading (1/s), lateral natural
+#: frequency (rad/s).
+K_SPEED, K_POSITION, K_HEADING, LATERAL_OMEGA = 1.5, 0.6, 2.7, 1.5
+#: IDM parameters (highway-env's defaults; gaps are bumper to bumper).
+IDM_ACCEL, IDM_BRAKE, IDM_GAP_M, IDM_HEADWAY_S, IDM_DELTA = 3.0, 5.0, 5.0, 1.5, 4.0
+#: Lateral distance (m) within which a vehicle ahead counts as the leader (as TAE's leader rule).
+LEADER_LATERAL_M = 1.8
+HISTORY_STEPS = 20
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angles wrapped to [-pi, pi)."""
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+class TrafficState:
+    """Per-vehicle arrays, [N] each unless stated.
+
+    Attributes:
+        x, y (m), heading (rad), speed (m/s), length, width (m), accel (m/s^2), steering (rad);
+        active (on the road and simulated), crashed, kind (EGO / TAE / IDM);
+        lane (lane-table number, -1 off the lanes), lane_offset (m, + = right of the centreline), on_road;
+        target_speed (m/s, IDM desired speed); plan [N, 31, 2] world positions every 0.1 s from the last replan,
+        plan_ok (the row follows its plan this interval; else IDM).
+    """
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        f = lambda: np.zeros(n)  # noqa: E731
+        self.x, self.y, self.heading, self.speed = f(), f(), f(), f()
+        self.length, self.width = np.full(n, 5.0), np.full(n, 2.0)
+        self.accel, self.steering = f(), f()
+        self.active = np.zeros(n, dtype=bool)
+        self.crashed = np.zeros(n, dtype=bool)
+        self.kind = np.full(n, IDM, dtype=np.int8)
+        self.lane = np.full(n, -1, dtype=np.int64)
+        self.lane_offset = f()
+        self.on_road = np.ones(n, dtype=bool)
+        self.target_speed = np.full(n, 25.0)
+        self.plan = np.zeros((n, 31, 2))
+        self.plan_ok = np.zeros(n, dtype=bool)
+
+    @property
+    def vx(self) -> np.ndarray:
+        return self.speed * np.cos(self.heading)
+
+    @property
+    def vy(self) -> np.ndarray:
+        return self.speed * np.sin(self.heading)
+
+
+class HistoryBuffer:
+    """10 Hz ring buffer of every row's x, y, vx, vy, heading over the last ``HISTORY_STEPS`` samples."""
+
+    def __init__(self, n: int, steps: int = HISTORY_STEPS) -> None:
+        self.steps = steps
+        self.states = np.zeros((n, steps, 5))
+        self.mask = np.zeros((n, steps), dtype=bool)
+        self.head = -1
+
+    def record(self, s: TrafficState) -> None:
+        """Append the current state of all rows (inactive rows are recorded as unobserved)."""
+        self.head = (self.head + 1) % self.steps
+        h = self.head
+        self.states[:, h, 0] = s.x
+        self.states[:, h, 1] = s.y
+        self.states[:, h, 2] = s.vx
+        self.states[:, h, 3] = s.vy
+        self.states[:, h, 4] = s.heading
+        self.mask[:, h] = s.active
+
+    def backfill(self, s: TrafficState, dt: float = 0.1) -> None:
+        """Fill the whole history by extrapolating the current state backwards at constant velocity."""
+        t = (np.arange(self.steps) - (self.steps - 1)) * dt  # [-1.9 .. 0]
+        self.states[:, :, 0] = s.x[:, None] + s.vx[:, None] * t[None, :]
+        self.states[:, :, 1] = s.y[:, None] + s.vy[:, None] * t[None, :]
+        self.states[:, :, 2] = s.vx[:, None]
+        self.states[:, :, 3] = s.vy[:, None]
+        self.states[:, :, 4] = s.heading[:, None]
+        self.mask[:] = s.active[:, None]
+        self.head = self.steps - 1
+
+    def ordered(self) -> tuple[np.ndarray, np.ndarray]:
+        """States [N, H, 5] and mask [N, H], oldest first."""
+        idx = (self.head + 1 + np.arange(self.steps)) % self.steps
+        return self.states[:, idx], self.mask[:, idx]
+
+
+def leaders(s: TrafficState) -> tuple[np.ndarray, np.ndarray]:
+    """Leader row of every row (-1 = none) and the bumper-to-bumper gap to it (m, inf without a leader).
+
+    The leader is the nearest active vehicle ahead along x within ``LEADER_LATERAL_M`` laterally.
+    """
+    dx = s.x[None, :] - s.x[:, None]  # [i, j]: j ahead of i
+    dy = np.abs(s.y[None, :] - s.y[:, None])
+    ok = (dx > 0) & (dy < LEADER_LATERAL_M) & s.active[None, :]
+    dist = np.where(ok, dx, np.inf)
+    lead = dist.argmin(axis=1)
+    has = np.isfinite(dist[np.arange(s.n), lead])
+    gap = np.where(has, dist[np.arange(s.n), lead] - 0.5 * (s.length + s.length[lead]), np.inf)
+    return np.where(has, lead, -1), gap
+
+
+def idm_acceleration(s: TrafficState, lead: np.ndarray, gap: np.ndarray) -> np.ndarray:
+    """[N] IDM acceleration (m/s^2) toward ``target_speed`` behind each row's leader."""
+    v = np.maximum(s.speed, 0.0)
+    free = IDM_ACCEL * (1.0 - (v / np.maximum(s.target_speed, 1.0)) ** IDM_DELTA)
+    dv = v - np.where(lead >= 0, s.speed[lead.clip(0)], v)
+    desired = IDM_GAP_M + np.maximum(0.0, v * IDM_HEADWAY_S + v * dv / (2.0 * np.sqrt(IDM_ACCEL * IDM_BRAKE)))
+    inter = np.where(lead >= 0, IDM_ACCEL * (desired / np.maximum(gap, 0.5)) ** 2, 0.0)
+    return free - inter
+
+
+def steering_for_yaw_rate(yaw_rate: np.ndarray, speed: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """Front-wheel angle (rad) that gives ``yaw_rate`` (rad/s) in highway-env's bicycle model, within limits."""
+    sin_beta = np.clip(yaw_rate * 0.5 * length / np.maximum(speed, 1.0), -0.99, 0.99)
+    beta = np.arcsin(sin_beta)
+    return np.clip(np.arctan(2.0 * np.tan(beta)), -MAX_STEERING_RAD, MAX_STEERING_RAD)
+
+
+def lateral_yaw_rate(
+    speed: np.ndarray, heading_error: np.ndarray, lateral_error: np.ndarray, curvature: np.ndarray
+) -> np.ndarray:
+    """Yaw-rate command (rad/s): feedforward ``speed * curvature`` plus heading and lateral-error feedback.
+
+    The feedback places the poles of the linearized error dynamics at ``LATERAL_OMEGA`` with damping 0.9.
+    """
+    v = np.maximum(speed, 1.0)
+    return speed * curvature + K_HEADING * heading_error + (LATERAL_OMEGA**2 / v) * lateral_error
+
+
+def track_plans(s: TrafficState, rows: np.ndarray, t_since_plan: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Acceleration and steering of ``rows`` following their plans (``s.plan``) at ``t_since_plan`` seconds.
+
+    Feedforward: the plan's speed change and curvature at the reference point; feedback: speed and position error
+    along the track, heading error and lateral error. Returns accel [R] (m/s^2) and steering [R] (rad).
+    """
+    plan = s.plan[rows]  # [R, 31, 2]
+    n_seg = plan.shape[1] - 1
+    tau = min(t_since_plan / PLAN_DT_S, n_seg - 1e-6)
+    k = int(np.floor(tau))
+    frac = tau - k
+    k_next = min(k + 1, n_seg - 1)
+    seg = (plan[:, k + 1] - plan[:, k]) / PLAN_DT_S  # [R, 2] velocity of the current plan segment
+    seg_next = (plan[:, k_next + 1] - plan[:, k_next]) / PLAN_DT_S
+    ref = plan[:, k] + frac * (plan[:, k + 1] - plan[:, k])
+    v_ref = np.hypot(seg[:, 0], seg[:, 1])
+    v_next = np.hypot(seg_next[:, 0], seg_next[:, 1])
+    a_ff = (v_next - v_ref) / PLAN_DT_S if k_next != k else np.zeros(len(rows))
+    h_ref = np.arctan2(seg[:, 1], seg[:, 0])
+    h_next = np.arctan2(seg_next[:, 1], seg_next[:, 0])
+    moving = v_ref > 0.5
+    h_ref = np.where(moving, h_ref, s.heading[rows])
+    curvature = np.where(moving & (v_next > 0.5), wrap_angle(h_next - h_ref) / np.maximum(v_ref * PLAN_DT_S, 1e-3), 0.0)
+    c, sn = np.cos(s.heading[rows]), np.sin(s.heading[rows])
+    ex, ey = ref[:, 0] - s.x[rows], ref[:, 1] - s.y[rows]
+    e_long = ex * c + ey * sn
+    e_lat = -ex * sn + ey * c
+    speed = s.speed[rows]
+    accel = a_ff + K_SPEED * (v_ref - speed) + K_POSITION * e_long
+    yaw = lateral_yaw_rate(speed, wrap_angle(h_ref - s.heading[rows]), e_lat, curvature)
+    return accel, steering_for_yaw_rate(yaw, speed, s.length[rows])
+
+
+def lane_keeping_steering(s: TrafficState, rows: np.ndarray, lane_heading: np.ndarray) -> np.ndarray:
+    """Steering (rad) that holds ``rows`` on their lane centrelines (lane heading [R] rad)."""
+    yaw = lateral_yaw_rate(
+        s.speed[rows], wrap_angle(lane_heading - s.heading[rows]), -s.lane_offset[rows], np.zeros(len(rows))
+    )
+    return steering_for_yaw_rate(yaw, s.speed[rows], s.length[rows])
+
+
+def bicycle_step(s: TrafficState, rows: np.ndarray, dt: float) -> None:
+    """Advance ``rows`` by ``dt`` seconds with their ``accel`` and ``steering`` (highway-env's bicycle model)."""
+    accel = np.clip(s.accel[rows], -MAX_BRAKE_MPS2, MAX_ACCEL_MPS2)
+    crashed = s.crashed[rows]
+    accel = np.where(crashed, -np.maximum(s.speed[rows], 0.0), accel)
+    steer = np.where(crashed, 0.0, np.clip(s.steering[rows], -MAX_STEERING_RAD, MAX_STEERING_RAD))
+    beta = np.arctan(0.5 * np.tan(steer))
+    v = s.speed[rows]
+    s.x[rows] += v * np.cos(s.heading[rows] + beta) * dt
+    s.y[rows] += v * np.sin(s.heading[rows] + beta) * dt
+    s.heading[rows] = wrap_angle(s.heading[rows] + v * np.sin(beta) / (0.5 * s.length[rows]) * dt)
+    s.speed[rows] = np.clip(v + accel * dt, 0.0, MAX_SPEED_MPS)
