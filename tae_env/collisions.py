@@ -35,6 +35,12 @@ def overlap_sat(ca: np.ndarray, cb: np.ndarray, ha: np.ndarray, hb: np.ndarray) 
     return ~separated.any(axis=1)
 
 
+def _half_extents(heading: np.ndarray, length: np.ndarray, width: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Half sizes (m) along x and y of each outline's axis-aligned bounding box."""
+    c, sn = np.abs(np.cos(heading)), np.abs(np.sin(heading))
+    return 0.5 * (length * c + width * sn), 0.5 * (length * sn + width * c)
+
+
 def colliding_pairs(
     x: np.ndarray,
     y: np.ndarray,
@@ -45,8 +51,8 @@ def colliding_pairs(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Every pair of active vehicles whose outlines overlap.
 
-    Broad phase: sweep and prune along x (vehicles sorted by x; pairs closer than the largest outline diameter in
-    both x and y are candidates); exact phase: the separating-axis test on the candidates.
+    Broad phase: sweep and prune along x over the axis-aligned bounding boxes (vehicles sorted by x), then a box
+    overlap test; exact phase: the separating-axis test on the remaining candidates.
 
     Returns:
         i, j: [P] int64 vehicle rows, each pair once.
@@ -55,25 +61,22 @@ def colliding_pairs(
     empty = np.zeros(0, dtype=np.int64)
     if len(rows) < 2:
         return empty, empty
-    reach = float(np.hypot(length[rows], width[rows]).max())
-    order = rows[np.argsort(x[rows], kind="stable")]
-    xs, ys = x[order], y[order]
+    hx, hy = _half_extents(heading[rows], length[rows], width[rows])
+    reach = 2.0 * float(hx.max())
+    order = np.argsort(x[rows], kind="stable")
+    xs, ys, hx, hy = x[rows][order], y[rows][order], hx[order], hy[order]
     cand_i, cand_j = [], []
     for k in range(1, len(order)):
-        close = (xs[k:] - xs[:-k]) < reach
-        if not close.any():
+        dx = xs[k:] - xs[:-k]
+        if not (dx < reach).any():
             break
-        close &= np.abs(ys[k:] - ys[:-k]) < reach
-        cand_i.append(order[:-k][close])
-        cand_j.append(order[k:][close])
+        box = (dx < hx[k:] + hx[:-k]) & (np.abs(ys[k:] - ys[:-k]) < hy[k:] + hy[:-k])
+        if box.any():
+            cand_i.append(order[:-k][box])
+            cand_j.append(order[k:][box])
     if not cand_i:
         return empty, empty
-    i, j = np.concatenate(cand_i), np.concatenate(cand_j)
-    radius = 0.5 * np.hypot(length, width)
-    circle = (x[i] - x[j]) ** 2 + (y[i] - y[j]) ** 2 < (radius[i] + radius[j]) ** 2
-    i, j = i[circle], j[circle]
-    if len(i) == 0:
-        return i, j
+    i, j = rows[np.concatenate(cand_i)], rows[np.concatenate(cand_j)]
     ci = corners(x[i], y[i], heading[i], length[i], width[i])
     cj = corners(x[j], y[j], heading[j], length[j], width[j])
     hit = overlap_sat(ci, cj, heading[i], heading[j])
@@ -111,11 +114,13 @@ def nearest_outline(
         return float("inf"), -1
     centre = np.hypot(x[others] - x[row], y[others] - y[row])
     radius = 0.5 * np.hypot(length, width)
-    lower = centre - radius[others] - radius[row]
-    cand = others[lower <= centre.min()]
-    c = corners(x, y, heading, length, width)
-    me = c[row]
-    ot = c[cand]  # [K, 4, 2]
+    lower = centre - radius[others] - radius[row]  # bounding circles
+    upper = centre - 0.5 * (np.minimum(length[others], width[others]) + min(length[row], width[row]))  # inscribed
+    cand = others[lower <= max(upper.min(), 0.0)]
+    me = corners(
+        x[row : row + 1], y[row : row + 1], heading[row : row + 1], length[row : row + 1], width[row : row + 1]
+    )[0]
+    ot = corners(x[cand], y[cand], heading[cand], length[cand], width[cand])  # [K, 4, 2]
     d1 = _point_segment_distance(me[None, :, None, :], ot[:, None, :, :], np.roll(ot, -1, axis=1)[:, None, :, :])
     d2 = _point_segment_distance(ot[:, :, None, :], me[None, None, :, :], np.roll(me, -1, axis=0)[None, None, :, :])
     d = np.minimum(d1.min(axis=(1, 2)), d2.min(axis=(1, 2)))

@@ -115,8 +115,12 @@ class _TAEStress:
         else:
             self.observation_type = observation_factory(self, obs_cfg)
         self.action_type = action_factory(self, self.config["action"])
-        self.observation_space = self.observation_type.space()
-        self.action_space = self.action_type.space()
+        # keep the same space objects across resets (users seed them once)
+        obs_space, act_space = self.observation_type.space(), self.action_type.space()
+        if getattr(self, "observation_space", None) != obs_space:
+            self.observation_space = obs_space
+        if getattr(self, "action_space", None) != act_space:
+            self.action_space = act_space
 
     # --- episode ---------------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
@@ -223,8 +227,7 @@ class _TAEStress:
         s.kind[0] = EGO
         s.kind[1 : len(rows)] = np.where(idm[rows[1:] - 1], IDM, TAE)
         s.target_speed[: len(rows)] = speed_all[rows]
-        lane, off, on_road = lt.locate(s.x, s.y)
-        _, lane_heading = lt.centre(lane.clip(0), s.x)
+        lane, off, on_road, centre, lane_heading = lt.locate(s.x, s.y)
         s.heading[: len(rows)] = lane_heading[: len(rows)]
         for k, ob in enumerate(obstacles):
             r = len(rows) + k
@@ -236,7 +239,8 @@ class _TAEStress:
         s.lane, s.lane_offset, s.on_road = lane, off, on_road
         self.state = s
         self.spawn_u = u_spawn[rows]
-        self.lane_centre_y, _ = lt.centre(s.lane.clip(0), s.x)
+        self.lane_centre_y, self.lane_heading = centre, lane_heading
+        self.lead, self.lead_gap = traffic.leaders(s)
         self.last_lane_change = np.full(n, -np.inf)
         self.history = HistoryBuffer(n)
         self.history.backfill(s)
@@ -492,7 +496,7 @@ class _TAEStress:
         bg = np.flatnonzero(s.active & (s.kind != EGO) & (s.kind != OBSTACLE))
         if not len(bg):
             return
-        lead, gap = traffic.leaders(s)
+        lead, gap = self.lead, self.lead_gap
         tracked = bg[(s.kind[bg] == TAE) & s.plan_ok[bg]]
         if len(tracked):
             t = (self.frame - round(self.plan_time * self.config["simulation_frequency"])) * dt
@@ -500,8 +504,7 @@ class _TAEStress:
         idm = bg[~((s.kind[bg] == TAE) & s.plan_ok[bg])]
         if len(idm):
             s.accel[idm] = traffic.idm_acceleration(s, lead, gap)[idm]
-            _, lane_heading = self.lanes.centre(s.lane[idm].clip(0), s.x[idm])
-            s.steering[idm] = traffic.lane_keeping_steering(s, idm, lane_heading)
+            s.steering[idm] = traffic.lane_keeping_steering(s, idm, self.lane_heading[idm])
         traffic.bicycle_step(s, bg, dt)
         bg_tae = bg[s.kind[bg] == TAE]
         self.metrics.tae_designated_steps += len(bg_tae)
@@ -509,15 +512,15 @@ class _TAEStress:
 
     def _update_lanes(self) -> None:
         s = self.state
-        lane, off, on_road = self.lanes.locate(s.x, s.y)
+        lane, off, on_road, centre, heading = self.lanes.locate(s.x, s.y)
         moving = s.kind != OBSTACLE
         s.lane = np.where(moving, lane, s.lane)
         s.lane_offset = np.where(moving, off, s.lane_offset)
         s.on_road = np.where(moving, on_road, s.on_road)
-        centre, _ = self.lanes.centre(s.lane.clip(0), s.x)
         changed = moving & (np.abs(centre - self.lane_centre_y) > 2.0)
         self.last_lane_change[changed] = self.time_s
         self.lane_centre_y = centre
+        self.lane_heading = heading
         bg = s.active & (s.kind != EGO) & (s.kind != OBSTACLE)
         self.metrics.background_steps += int(bg.sum())
         self.metrics.offroad_steps += int((bg & ~s.on_road).sum())
@@ -526,19 +529,18 @@ class _TAEStress:
             s.active[exited] = False
             gone = {int(r) for r in np.flatnonzero(exited)}
             self.road.vehicles = [v for v in self.road.vehicles if getattr(v, "_row", -1) not in gone]
+        self.lead, self.lead_gap = traffic.leaders(s)
 
     def _lateral_speed(self) -> np.ndarray:
         s = self.state
-        _, lane_heading = self.lanes.centre(s.lane.clip(0), s.x)
-        return s.speed * np.sin(s.heading - lane_heading)
+        return s.speed * np.sin(s.heading - self.lane_heading)
 
     def _sample_headways(self) -> None:
         s = self.state
         rows = np.flatnonzero((s.kind == TAE) & s.active & ~s.crashed)
         if not len(rows):
             return
-        lead, gap = traffic.leaders(s)
-        lead, gap = lead[rows], gap[rows]
+        lead, gap = self.lead[rows], self.lead_gap[rows]
         has = lead >= 0
         rows, lead, gap = rows[has], lead[has], gap[has]
         front_gap = gap + s.length[lead]  # bumper gap + leader length = front-to-front

@@ -89,7 +89,10 @@ class EpisodeMetrics:
     def add_headways(self, headways: np.ndarray) -> None:
         """Record steady-following time headways (s) of TAE vehicles at one 10 Hz sample."""
         if len(headways):
-            self.headway_counts += np.histogram(headways, HEADWAY_BINS_S)[0]
+            width = HEADWAY_BINS_S[1] - HEADWAY_BINS_S[0]
+            idx = np.floor((headways - HEADWAY_BINS_S[0]) / width).astype(np.int64)
+            idx = idx[(idx >= 0) & (idx < len(self.headway_counts))]
+            self.headway_counts += np.bincount(idx, minlength=len(self.headway_counts))
             self.headway_sum += float(headways.sum())
             self.headway_n += len(headways)
 

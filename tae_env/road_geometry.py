@@ -56,18 +56,23 @@ class LaneTable:
             self.left[k] = number.get((_from, _to, i - 1), -1)
             self.right[k] = number.get((_from, _to, i + 1), -1)
         self.road_end_x = float(self.x_end.max())
+        self.straight = np.array([np.ptp(h) < 1e-9 and np.ptp(y) < 1e-9 for h, y in zip(hs, ys, strict=True)])
+        self.y0 = np.array([y[0] for y in ys])
+        self.h0 = np.array([h[0] for h in hs])
 
     def centre(self, lane: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Centreline y (m) and heading (rad) of lanes ``lane`` [N] at ``x`` [N]."""
-        y = np.zeros(len(x))
-        h = np.zeros(len(x))
-        for k in np.unique(lane):
-            sel = lane == k
-            y[sel] = np.interp(x[sel], self.x[k], self.y[k])
-            h[sel] = np.interp(x[sel], self.x[k], self.heading[k])
+        y = self.y0[lane].copy()
+        h = self.h0[lane].copy()
+        curved = ~self.straight[lane]
+        if curved.any():
+            for k in np.unique(lane[curved]):
+                sel = lane == k
+                y[sel] = np.interp(x[sel], self.x[k], self.y[k])
+                h[sel] = np.interp(x[sel], self.x[k], self.heading[k])
         return y, h
 
-    def locate(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def locate(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, ...]:
         """Nearest lane of each point.
 
         Args:
@@ -75,25 +80,33 @@ class LaneTable:
 
         Returns:
             lane [N] (-1 where no lane covers x), signed lateral offset [N] from its centreline (m, + = right),
-            and on_road [N] (the point lies within a lane's width).
+            on_road [N] (the point lies within a lane's width), the lane's centreline y [N] (m) and heading [N] (rad)
+            at x.
         """
         best = np.full(len(x), np.inf)
         lane = np.full(len(x), -1, dtype=np.int64)
-        offset = np.zeros(len(x))
+        centre = y.astype(float).copy()
+        heading = np.zeros(len(x))
         for k in range(self.n_lanes):
             inside = (x >= self.x_start[k]) & (x <= self.x_end[k])
-            d = y - np.interp(x, self.x[k], self.y[k])
-            better = inside & (np.abs(d) < best)
-            best = np.where(better, np.abs(d), best)
-            offset = np.where(better, d, offset)
+            if not inside.any():
+                continue
+            yc = self.y0[k] if self.straight[k] else np.interp(x, self.x[k], self.y[k])
+            d = np.abs(y - yc)
+            better = inside & (d < best)
+            best = np.where(better, d, best)
+            centre = np.where(better, yc, centre)
             lane = np.where(better, k, lane)
+            if self.straight[k]:
+                heading = np.where(better, self.heading[k][0], heading)
+            else:
+                heading = np.where(better, np.interp(x, self.x[k], self.heading[k]), heading)
         on_road = (lane >= 0) & (best <= 0.5 * self.width[lane.clip(0)] + 1e-9)
-        return lane, offset, on_road
+        return lane, y - centre, on_road, centre, heading
 
     def lane_exists(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """[N] bool: some lane centreline lies within half a lane width of (x, y)."""
-        _, _, on_road = self.locate(x, y)
-        return on_road
+        return self.locate(x, y)[2]
 
     def chains(self) -> list[list[int]]:
         """Maximal successor chains of lanes starting at lanes without a predecessor (the spawn lanes)."""
