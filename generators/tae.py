@@ -425,6 +425,21 @@ class TAE(nn.Module):
     ) -> torch.Tensor:
         """Latents (``z_int`` [B, 3], ``u`` [B, 1], ``z_gauss`` [B, G]), context x [B, D] and the leader state (see
         :func:`leader_state`) -> future positions [B, F, 2] (m, relative to the present position)."""
+        return self.decode_with_speed(latents, x, lead)[0]
+
+    def decode_with_speed(
+        self,
+        latents: dict[str, torch.Tensor],
+        x: torch.Tensor,
+        lead: dict[str, torch.Tensor],
+        v_desired: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """As :meth:`decode`, also returning the desired speed [B] (m/s) of the car-following rollout.
+
+        ``v_desired`` [B] (m/s), if given, replaces the decoded desired speed where it is not NaN (closed loop
+        keeps a driver's desired speed for the episode; the decoded one is relative to the present speed). The
+        vanilla variant has no rollout and returns its present speed.
+        """
         cfg = self.cfg
         parts = [latents["z_gauss"]] if self.vanilla else [latents["z_int"], latents["z_gauss"]]
         if self.dec_context is not None:
@@ -435,13 +450,14 @@ class TAE(nn.Module):
         v0 = lead["v0"]
         if self.vanilla:
             base = v0.unsqueeze(1) * t.view(1, -1, 1)
-            return base + res
+            return base + res, v0[:, 0]
         tau = self.headway_from_score(latents["u"])[:, 0]
-        v_desired = v0[:, 0] + 5.0 * torch.tanh(raw[:, -2])
+        decoded = v0[:, 0] + 5.0 * torch.tanh(raw[:, -2])
+        v_desired = decoded if v_desired is None else torch.where(torch.isnan(v_desired), decoded, v_desired)
         relax = 0.5 + 4.5 * torch.sigmoid(raw[:, -1])
         long = car_following_rollout(v0[:, 0], lead["gap"], lead["speed"], tau, v_desired, relax, cfg.future_steps)
         lat = v0[:, 1:2] * t.view(1, -1)
-        return torch.stack([long, lat], dim=-1) + res
+        return torch.stack([long, lat], dim=-1) + res, v_desired
 
     def forward(self, batch: dict[str, torch.Tensor], decode: bool = True) -> dict[str, torch.Tensor]:
         """Encode and reconstruct: the latents plus ``x`` [B, D], ``lead`` (leader state) and, if ``decode``,

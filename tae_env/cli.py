@@ -157,6 +157,33 @@ def _cmd_eval_generator(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from tae_env.demo import behavior_spec, demo_report, parse_values, run_demo
+
+    behavior = behavior_spec(args.behavior, args.offset, args.intention, args.affected, parse_values(args.values))
+    result = run_demo(
+        env_id=args.env,
+        behavior=behavior,
+        ego=args.ego,
+        vehicles=args.vehicles,
+        duration=args.duration,
+        seed=args.seed,
+        show_plans=args.show_plans,
+        video=args.video,
+        fps=args.fps,
+    )
+    print(demo_report(result))
+    return 0
+
+
+def _cmd_bench_throughput(args: argparse.Namespace) -> int:
+    from benchmarks.throughput import run
+
+    argv = sys.argv[1:]
+    run(args, argv, command="tae-stress " + " ".join(argv))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``tae-stress`` (subcommands below)."""
     parser = argparse.ArgumentParser(
@@ -283,6 +310,74 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1), help="torch CPU threads")
     ev.add_argument("--json", help="write the results here")
     ev.set_defaults(func=_cmd_eval_generator)
+
+    demo = sub.add_parser(
+        "demo",
+        help="run one episode of a TAE-Stress env and print its metrics (optionally write a video)",
+        description="Run ONE episode of TAE-Stress-v0 (or TAE-Stress-Merge-v0) with a chosen behavior program for "
+        "the background vehicles and a simple ego, then print the final step's episode metrics as a markdown table "
+        "and a summary of the behaviors (vehicles per controller and intention, aggressiveness range). With "
+        "--video, frames are rendered every step and written as a GIF (Pillow) or MP4 (imageio).",
+    )
+    demo.add_argument("--env", default="TAE-Stress-v0", help="env id: TAE-Stress-v0 or TAE-Stress-Merge-v0")
+    demo.add_argument(
+        "--behavior",
+        choices=["sample", "encode", "sweep", "fixed"],
+        default="sample",
+        help="behavior program: sample (prior draws), encode (TAE's most likely values), sweep (encoded plus "
+        "--offset and an optional --intention) or fixed (explicit per-vehicle values from --values JSON) "
+        "(default sample)",
+    )
+    demo.add_argument(
+        "--offset", type=float, default=None, help="sweep only: aggressiveness offset in prior sigma (+ = bolder)"
+    )
+    demo.add_argument(
+        "--intention", choices=["keep", "left", "right"], default=None, help="sweep only: force this intention"
+    )
+    demo.add_argument(
+        "--values",
+        default=None,
+        help="fixed only: JSON list (or a .json file) of per-vehicle dicts, nearest to the ego first, e.g. "
+        '\'[{"aggressiveness": 2, "intention": "left"}]\' or \'[{"headway_s": 0.8, "intention": "keep"}]\'',
+    )
+    demo.add_argument(
+        "--affected", default="all", help="'all' or K: the program applies to the K TAE vehicles nearest the ego"
+    )
+    demo.add_argument("--vehicles", type=int, default=None, help="background vehicles (default: the env's, 50 / 10)")
+    demo.add_argument("--duration", type=float, default=None, help="episode length in s (default: the env's, 40 / 20)")
+    demo.add_argument("--seed", type=int, default=0, help="seed of the episode and the random ego (default 0)")
+    demo.add_argument(
+        "--ego",
+        choices=["idm", "keep", "random"],
+        default="idm",
+        help="idm: highway-env's IDM vehicle drives the ego; keep: IDLE meta action every step; random: seeded "
+        "random meta actions (default idm)",
+    )
+    demo.add_argument("--show-plans", action="store_true", help="draw the TAE plans in the video frames")
+    demo.add_argument("--video", default=None, help="write the episode as out.gif (Pillow) or out.mp4 (imageio)")
+    demo.add_argument(
+        "--fps", type=float, default=None, help="video frames per second (default: the policy frequency, real time)"
+    )
+    demo.set_defaults(func=_cmd_demo)
+
+    bench = sub.add_parser(
+        "bench",
+        help="benchmarks of the envs",
+        description="Benchmarks of the TAE-Stress envs (results as JSON with the command and the machine).",
+    )
+    bsub = bench.add_subparsers(dest="bench_command", metavar="BENCH_COMMAND", required=True)
+    from benchmarks.throughput import __doc__ as throughput_doc
+    from benchmarks.throughput import add_arguments as add_throughput_arguments
+
+    tp = bsub.add_parser(
+        "throughput",
+        help="env steps/s of TAE-Stress-v0 against highway-v0 and highway-fast-v0",
+        description=throughput_doc.split("\n\n")[0].replace("\n", " ")
+        + " "
+        + throughput_doc.split("\n\n")[1].replace("\n", " "),
+    )
+    add_throughput_arguments(tp)
+    tp.set_defaults(func=_cmd_bench_throughput)
     return parser
 
 

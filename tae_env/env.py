@@ -272,6 +272,7 @@ class _TAEStress:
         self.intention_dir_y = np.zeros(n)  # lateral direction of a commanded lane change (-1 left, +1 right)
         self.intention_start_y = np.zeros(n)
         self.lane_change_active = np.zeros(n, dtype=bool)  # a commanded change found its gap and is under way
+        self.v_desired = np.full(n, np.nan)
         tae_rows = np.flatnonzero(s.kind == TAE)
         self.program = np.array(["encode"] * n, dtype=object)
         if len(tae_rows):
@@ -286,6 +287,7 @@ class _TAEStress:
             )
             u_enc = np.full(n, np.nan)
             u_enc[tae_rows] = enc["u"]
+            self.v_desired[tae_rows] = enc["v_desired"]  # the driver's desired speed, kept for the episode
             self.u_fixed[tae_rows] = u_enc[tae_rows]  # encode: the most likely value, fixed for the episode
             dist = np.hypot(s.x[tae_rows] - s.x[0], s.y[tae_rows] - s.y[0])
             order = tae_rows[np.argsort(dist, kind="stable")]
@@ -390,9 +392,8 @@ class _TAEStress:
         commanded = self.intention[rows]
         model_intention = np.where((commanded > 0) & ~self.lane_change_active[rows], 0, commanded)
         states, mask = self.history.ordered()
-        out = self.policy.plan(
-            states, mask, np.stack([s.length, s.width], 1), rows, self.u_fixed[rows], model_intention
-        )
+        sizes = np.stack([s.length, s.width], 1)
+        out = self.policy.plan(states, mask, sizes, rows, self.u_fixed[rows], model_intention, self.v_desired[rows])
         plan = out["plan"]
         finite = out["finite"]
         effective = np.where(model_intention >= 0, model_intention, out["intention_probs"].argmax(axis=1))

@@ -69,6 +69,7 @@ class TAEPolicy:
         targets: np.ndarray,
         u_fixed: np.ndarray,
         intention: np.ndarray,
+        v_desired: np.ndarray | None = None,
     ) -> dict[str, np.ndarray]:
         """Encode and decode all ``targets`` in one pass.
 
@@ -78,10 +79,12 @@ class TAEPolicy:
             targets: [B] rows to plan.
             u_fixed: [B] standard score of ln tau to decode with (NaN = TAE's encoded value).
             intention: [B] int, 0 keep / 1 left / 2 right forced as one-hot, -1 = TAE's encoded probabilities.
+            v_desired: [B] desired speeds (m/s) to decode with (NaN or None = TAE's decoded value).
 
         Returns:
             ``plan`` [B, 30, 2] world positions every 0.1 s (m), ``u`` [B] encoded score of ln tau,
-            ``intention_probs`` [B, 3], ``finite`` [B] bool (the plan has no NaN or inf).
+            ``intention_probs`` [B, 3], ``finite`` [B] bool (the plan has no NaN or inf), ``v_desired`` [B] the
+            desired speeds decoded with (m/s).
         """
         st = torch.as_tensor(states, dtype=torch.float32)
         tgt = torch.as_tensor(targets, dtype=torch.long)
@@ -106,7 +109,9 @@ class TAEPolicy:
         forced = torch.as_tensor(intention, dtype=torch.long)
         onehot = torch.nn.functional.one_hot(forced.clamp(min=0), 3).to(torch.float32)
         z_int = torch.where((forced >= 0).unsqueeze(-1), onehot, enc["z_int"])
-        rel = m.decode({"z_int": z_int, "u": u, "z_gauss": enc["z_gauss"]}, x, lead)
+        latents = {"z_int": z_int, "u": u, "z_gauss": enc["z_gauss"]}
+        given = None if v_desired is None else torch.as_tensor(v_desired, dtype=torch.float32)
+        rel, vd = m.decode_with_speed(latents, x, lead, given)
         plan = rel.numpy().astype(np.float64) + states[targets, -1, None, :2]
         finite = np.isfinite(plan).all(axis=(1, 2)) & np.isfinite(u_enc.numpy())
         return {
@@ -114,4 +119,5 @@ class TAEPolicy:
             "u": u_enc.numpy().astype(np.float64),
             "intention_probs": enc["z_int"].numpy().astype(np.float64),
             "finite": finite,
+            "v_desired": vd.numpy().astype(np.float64),
         }

@@ -1,0 +1,235 @@
+"""Conformance, determinism, pickling, config errors and behavior programs of every registered TAE-Stress id."""
+
+from __future__ import annotations
+
+import pickle
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import tae_env
+from tae_env.traffic import IDM, TAE
+
+IDS = sorted(tae_env.ENV_IDS)
+SMALL = {"vehicles_count": 10, "duration": 20.0}
+
+
+def make(env_id: str, **config):
+    return gym.make(env_id, config={**SMALL, **config}).unwrapped
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_gymnasium_check_env_with_warnings_as_errors(env_id):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(make(env_id))
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_sb3_check_env(env_id):
+    with warnings.catch_warnings():
+        # SB3 advises flattening 2-D observations; highway-env's Kinematics layout is 2-D by design
+        warnings.filterwarnings("ignore", message=".*unconventional shape.*")
+        sb3_check_env(make(env_id))
+
+
+def test_registration_forms():
+    env = gym.make("tae_env:TAE-Stress-v0", config=SMALL)
+    obs, info = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    assert "behaviors" in info and len(info["behaviors"]) == 10
+
+
+def _rollout(env_id: str, steps: int, seed: int) -> tuple[list, list, list]:
+    env = make(env_id)
+    rng = np.random.default_rng(0)
+    obs, info = env.reset(seed=seed)
+    observations, rewards, infos = [obs], [], [repr(info)]
+    for t in range(steps):
+        obs, reward, terminated, truncated, info = env.step(int(rng.integers(5)))
+        observations.append(obs)
+        rewards.append(reward)
+        infos.append(repr(info))
+        if terminated or truncated:
+            obs, info = env.reset(seed=seed + 1 + t)
+            observations.append(obs)
+            infos.append(repr(info))
+    return observations, rewards, infos
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_same_seed_same_rollout_for_200_steps(env_id):
+    a = _rollout(env_id, 200, seed=3)
+    b = _rollout(env_id, 200, seed=3)
+    assert all(np.array_equal(x, y) for x, y in zip(a[0], b[0], strict=True))
+    assert a[1] == b[1]
+    assert a[2] == b[2]
+    c = _rollout(env_id, 20, seed=4)
+    assert not all(np.array_equal(x, y) for x, y in zip(a[0][:21], c[0][:21], strict=False))
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_pickle_round_trip_continues_identically(env_id):
+    env = make(env_id)
+    env.reset(seed=5)
+    env.step(1)
+    clone = pickle.loads(pickle.dumps(env))
+    for action in (3, 1, 4):
+        a, b = env.step(action), clone.step(action)
+        assert np.array_equal(a[0], b[0])
+        assert a[1:4] == b[1:4]
+        assert repr(a[4]) == repr(b[4])
+
+
+@pytest.mark.parametrize(
+    ("config", "match"),
+    [
+        ({"vehicle_count": 5}, "unknown config keys"),
+        ({"vehicles_count": -1}, "vehicles_count"),
+        ({"vehicles_count": 2.5}, "vehicles_count"),
+        ({"simulation_frequency": 15}, "multiple of 10"),
+        ({"policy_frequency": 3}, "divisor"),
+        ({"idm_share": 1.5}, "idm_share"),
+        ({"behavior": "random"}, "behavior.program"),
+        ({"behavior": {"program": "sweep", "offset": float("nan")}}, "behavior.offset"),
+        ({"behavior": {"program": "sample", "offset": 1.0}}, "behavior.offset"),
+        ({"behavior": {"program": "fixed"}}, "behavior.values"),
+        ({"behavior": {"program": "sweep", "intention": "up"}}, "behavior.intention"),
+        ({"behavior": {"program": "sweep", "affected": -2}}, "behavior.affected"),
+        ({"action": {"type": "MultiAgentAction"}}, "action"),
+    ],
+)
+def test_bad_config_names_key_and_allowed_values(config, match):
+    with pytest.raises(ValueError, match=match):
+        gym.make("TAE-Stress-v0", config=config)
+
+
+def test_bad_reset_options():
+    env = make("TAE-Stress-v0")
+    with pytest.raises(ValueError, match="unknown reset options"):
+        env.reset(seed=0, options={"behaviour": "sample"})
+    with pytest.raises(ValueError, match="options.behavior"):
+        env.reset(seed=0, options={"behavior": {"program": "sweep", "offset": 99}})
+
+
+def test_step_and_episode_info_names():
+    env = make("TAE-Stress-v0", duration=3.0)
+    env.reset(seed=0)
+    done = False
+    while not done:
+        _, reward, terminated, truncated, info = env.step(1)
+        done = terminated or truncated
+        for key in ("crashed", "risky", "min_distance", "min_ttc"):
+            assert key in info
+        assert -1.0 - 1e-9 <= reward <= 1.0 + 1e-9
+    m = info["episode_metrics"]
+    for key in (
+        "collision",
+        "at_fault",
+        "collision_type",
+        "risky",
+        "min_distance",
+        "min_ttc",
+        "background_collisions",
+        "offroad_steps",
+        "tae_control_share",
+        "mean_time_headway",
+        "behaviors",
+        "fallbacks",
+    ):
+        assert key in m
+    assert truncated and m["frames"] == 30
+
+
+def test_behavior_programs_set_the_latents():
+    env = make("TAE-Stress-v0", vehicles_count=12)
+    _, info = env.reset(seed=1, options={"behavior": "encode"})
+    encoded = {b["id"]: b["aggressiveness"] for b in info["behaviors"]}
+    _, info = env.reset(seed=1, options={"behavior": {"program": "sweep", "offset": 1.5, "intention": "left"}})
+    for b in info["behaviors"]:
+        assert b["aggressiveness"] == pytest.approx(encoded[b["id"]] + 1.5)
+        assert b["intention"] in ("left", "keep")  # keep where no lane exists on the left
+    values = [{"headway_s": 1.0, "intention": "keep"}, {"aggressiveness": -2.0, "intention": "right"}]
+    _, info = env.reset(seed=1, options={"behavior": {"program": "fixed", "values": values, "affected": 3}})
+    s = env.state
+    order = np.argsort(np.hypot(s.x[1:] - s.x[0], s.y[1:] - s.y[0]), kind="stable") + 1
+    by_id = {b["id"]: b for b in info["behaviors"]}
+    assert by_id[int(order[0])]["headway_s"] == pytest.approx(1.0)
+    assert by_id[int(order[1])]["aggressiveness"] == pytest.approx(-2.0)
+    assert by_id[int(order[2])]["aggressiveness"] == pytest.approx(-2.0)
+    assert all(by_id[int(r)]["program"] == "encode" for r in order[3:])
+    _, info = env.reset(seed=1, options={"behavior": "sample"})
+    assert {b["program"] for b in info["behaviors"]} == {"sample"}
+
+
+def test_idm_share_gives_idm_vehicles():
+    env = make("TAE-Stress-v0", vehicles_count=20, idm_share=0.5)
+    _, info = env.reset(seed=0)
+    kinds = env.state.kind[1:21]
+    assert (kinds == IDM).any() and (kinds == TAE).any()
+    assert {b["controller"] for b in info["behaviors"]} == {"tae", "idm"}
+
+
+def test_headway_knob_acts_in_closed_loop():
+    """All vehicles told to keep 1.0 s follow closer than all vehicles told to keep 3.0 s (same seed)."""
+    means = []
+    for headway in (1.0, 3.0):
+        env = make("TAE-Stress-v0", vehicles_count=30, duration=15.0, lanes_count=2, vehicles_density=1.5)
+        beh = {"program": "fixed", "values": [{"headway_s": headway, "intention": "keep"}]}
+        env.reset(seed=2, options={"behavior": beh})
+        done = False
+        while not done:
+            *_, terminated, truncated, info = env.step(1)
+            done = terminated or truncated
+        means.append(info["episode_metrics"]["mean_time_headway"])
+    assert means[0] < means[1] - 0.5
+
+
+def test_non_finite_plans_fall_back_to_idm_and_never_reach_observations(monkeypatch):
+    env = make("TAE-Stress-v0")
+    env.reset(seed=0)
+    original = env.policy.plan
+
+    def broken(*args, **kwargs):
+        out = original(*args, **kwargs)
+        out["plan"][::2] = np.nan
+        out["finite"] = np.isfinite(out["plan"]).all(axis=(1, 2))
+        return out
+
+    monkeypatch.setattr(env.policy, "plan", broken)
+    for _ in range(3):
+        obs, *_ = env.step(1)
+        assert np.isfinite(obs).all()
+    assert np.isfinite(env.state.x).all() and np.isfinite(env.state.y).all()
+    m = env.episode_metrics()
+    assert m["fallbacks"]["non_finite_plan"] > 0
+    assert m["tae_control_share"] < 1.0
+
+
+def test_ego_collision_is_detected_typed_and_penalized():
+    env = make("TAE-Stress-v0")
+    env.reset(seed=0)
+    s = env.state
+    # put a background vehicle just ahead of the ego in its lane, stopped: a rear-end collision by the ego
+    s.x[1], s.y[1], s.speed[1], s.heading[1] = s.x[0] + 6.0, s.y[0], 0.0, 0.0
+    env.lane_centre_y[1] = env.lane_centre_y[0]  # placed, not a lane change
+    _, reward, terminated, _, info = env.step(1)
+    assert info["crashed"] and terminated
+    m = info["episode_metrics"]
+    assert m["collision"] and m["collision_type"] == "rear-end" and m["at_fault"]
+    assert m["collision_partner"] == 1
+    assert reward < 0.0
+    assert info["risky"] and info["min_distance"] == 0.0
+
+
+def test_rgb_array_render_shows_the_road():
+    env = gym.make("TAE-Stress-v0", config={**SMALL, "show_plans": True}, render_mode="rgb_array")
+    env.reset(seed=0)
+    env.step(1)
+    frame = env.render()
+    assert frame.ndim == 3 and frame.shape[2] == 3
+    assert frame.std() > 5.0  # not a blank frame
