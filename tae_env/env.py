@@ -34,6 +34,17 @@ HIGHWAY_LENGTH_M = 10_000.0
 LANE_END_WARNING_M = 150.0
 #: Merge scenario: the episode ends when the ego has passed the merge (highway-env's rule, m).
 MERGE_END_X_M = 370.0
+#: Length (s) of the window over which intention labels and probabilities are defined (2 s history + 3 s future).
+INTENTION_WINDOW_S = 5.0
+#: Why a TAE vehicle is not following its TAE plan in a frame (index 0 = it is).
+FALLBACK_REASONS = ("none", "non_finite_plan", "plan_leaves_road", "emergency_braking")
+#: A TAE vehicle whose closing speed needs more than this deceleration (m/s^2) to stop 2 m behind its leader
+#: brakes with that deceleration (an override of TAE's longitudinal command, counted as a fallback).
+EMERGENCY_DECEL_MPS2 = 3.0
+#: Gap acceptance of lane changes: the smallest bumper gap (m), and the share of the driver's own time headway.
+GAP_MIN_M, GAP_ACCEPT_FRACTION = 4.0, 0.3
+#: Duration (s) over which gap acceptance projects the gaps.
+LANE_CHANGE_S = 3.0
 #: Time constant (s) with which keep-lane plans return to the lane centre.
 LANE_CENTRING_S = 1.5
 
@@ -241,6 +252,7 @@ class _TAEStress:
         self.spawn_u = u_spawn[rows]
         self.lane_centre_y, self.lane_heading = centre, lane_heading
         self.lead, self.lead_gap = traffic.leaders(s)
+        self.plan_fallback = np.zeros(n, dtype=np.int64)
         self.last_lane_change = np.full(n, -np.inf)
         self.history = HistoryBuffer(n)
         self.history.backfill(s)
@@ -263,32 +275,38 @@ class _TAEStress:
 
     # --- behaviors --------------------------------------------------------------------------------------------
     def _assign_behaviors(self) -> None:
-        """Set each TAE vehicle's aggressiveness score and intention for the episode from the behavior program."""
+        """Set each TAE vehicle's aggressiveness score, desired speed and intention mode for the episode.
+
+        Intention state per row: ``intention`` -1 = free (the lane-change process decides, see
+        :meth:`_lane_change_process`), 0 = keep, 1 / 2 = a lane change left / right, commanded or drawn;
+        ``baseline`` is what a row returns to after a lane change (-1 free, or 0 for an explicit keep).
+        """
         s = self.state
         spec = self._episode_behavior
         n = s.n
         self.u_fixed = np.full(n, np.nan)
         self.intention = np.full(n, -1, dtype=np.int64)
-        self.intention_dir_y = np.zeros(n)  # lateral direction of a commanded lane change (-1 left, +1 right)
+        self.baseline = np.full(n, -1, dtype=np.int64)
+        self.use_prior_rates = np.zeros(n, dtype=bool)  # lane-change rates from the data (sample) instead of TAE
+        self.intention_dir_y = np.zeros(n)  # lateral direction of a lane change (-1 left, +1 right)
         self.intention_start_y = np.zeros(n)
-        self.lane_change_active = np.zeros(n, dtype=bool)  # a commanded change found its gap and is under way
+        self.lane_change_active = np.zeros(n, dtype=bool)  # the change found its gap and is under way
         self.v_desired = np.full(n, np.nan)
+        self.change_probs = np.zeros((n, 3))
+        self.change_probs[:, 0] = 1.0
+        self.initial_intention = np.full(n, -1, dtype=np.int64)
         tae_rows = np.flatnonzero(s.kind == TAE)
         self.program = np.array(["encode"] * n, dtype=object)
         if len(tae_rows):
             states, mask = self.history.ordered()
-            enc = self.policy.plan(
-                states,
-                mask,
-                np.stack([s.length, s.width], 1),
-                tae_rows,
-                np.full(len(tae_rows), np.nan),
-                np.full(len(tae_rows), -1),
-            )
+            sizes = np.stack([s.length, s.width], 1)
+            free = np.full(len(tae_rows), np.nan)
+            enc = self.policy.plan(states, mask, sizes, tae_rows, free, np.zeros(len(tae_rows), dtype=np.int64))
             u_enc = np.full(n, np.nan)
             u_enc[tae_rows] = enc["u"]
             self.v_desired[tae_rows] = enc["v_desired"]  # the driver's desired speed, kept for the episode
             self.u_fixed[tae_rows] = u_enc[tae_rows]  # encode: the most likely value, fixed for the episode
+            self.change_probs[tae_rows] = enc["window_intention_probs"]
             dist = np.hypot(s.x[tae_rows] - s.x[0], s.y[tae_rows] - s.y[0])
             order = tae_rows[np.argsort(dist, kind="stable")]
             k = len(order) if spec["affected"] == "all" else min(int(spec["affected"]), len(order))
@@ -299,10 +317,11 @@ class _TAEStress:
                 self.u_fixed[chosen] = u_enc[chosen] - spec["offset"]  # score = -u: +offset = more aggressive
                 if spec["intention"] is not None:
                     self.intention[chosen] = INTENTIONS.index(spec["intention"])
+                    if spec["intention"] == "keep":
+                        self.baseline[chosen] = 0
             elif prog == "sample":
                 self.u_fixed[chosen] = self.spawn_u[chosen]
-                p = self.policy.intention_prior / self.policy.intention_prior.sum()
-                self.intention[chosen] = self.np_random.choice(3, size=len(chosen), p=p)
+                self.use_prior_rates[chosen] = True
             elif prog == "fixed":
                 values = spec["values"]
                 for i, r in enumerate(chosen):
@@ -312,14 +331,40 @@ class _TAEStress:
                     else:
                         self.u_fixed[r] = -v["aggressiveness"]
                     self.intention[r] = INTENTIONS.index(v["intention"])
+                    if v["intention"] == "keep":
+                        self.baseline[r] = 0
             self._start_lane_changes(tae_rows[self.intention[tae_rows] > 0], count_infeasible=True)
+            self.initial_intention[:] = self.intention
         self.behaviors = self._behavior_table()
         for obj, r in zip(self.bg_objects, self.bg_rows, strict=True):
             obj.color = _aggressiveness_colour(-self.u_fixed[r]) if s.kind[r] == TAE else (100, 200, 255)
 
+    def _lane_change_process(self, rows: np.ndarray) -> None:
+        """Free rows start a lane change with the probability of one in this replan interval.
+
+        TAE's intention probabilities (or, under ``sample``, the training data's class frequencies) are for a 5 s
+        window; a free vehicle starts a left / right change in an interval of ``replan_interval`` seconds with
+        probability ``p_k * replan_interval / 5 s``, so the lane-change rate matches them.
+        """
+        free = rows[(self.intention[rows] < 0) & (self.state.lane[rows] >= 0)]
+        if not len(free):
+            return
+        prior = self.policy.intention_prior / self.policy.intention_prior.sum()
+        probs = np.where(self.use_prior_rates[free, None], prior[None, :], self.change_probs[free])
+        scale = self.config["replan_interval"] / INTENTION_WINDOW_S
+        draw = self.np_random.random(len(free))
+        p_left, p_right = probs[:, 1] * scale, probs[:, 2] * scale
+        left = draw < p_left
+        right = ~left & (draw < p_left + p_right)
+        go = free[left | right]
+        if len(go):
+            self.intention[go] = np.where(left[left | right], 1, 2)
+            self._start_lane_changes(go, count_infeasible=False)
+
     def _start_lane_changes(self, rows: np.ndarray, count_infeasible: bool) -> None:
-        """Check the commanded lane changes of ``rows``: infeasible ones (no lane on that side) become keep; the
-        others start once the target lane has a gap the driver accepts (see :meth:`_gaps_accepted`)."""
+        """Check the lane changes of ``rows``: infeasible ones (no lane on that side) go back to their baseline
+        (commanded ones are counted); the others start once the target lane has a gap the driver accepts (see
+        :meth:`_gaps_accepted`)."""
         if not len(rows):
             return
         s = self.state
@@ -328,7 +373,9 @@ class _TAEStress:
         feasible = self.lanes.lane_exists(s.x[rows] + 2.0 * s.speed[rows], self.lane_centre_y[rows] + direction * width)
         if count_infeasible:
             self.metrics.infeasible_intentions += int((~feasible).sum())
-        self.intention[rows[~feasible]] = 0
+            self.intention[rows[~feasible]] = 0
+        else:
+            self.intention[rows[~feasible]] = self.baseline[rows[~feasible]]
         ok = rows[feasible]
         self.intention_dir_y[ok] = direction[feasible]
         self.intention_start_y[ok] = self.lane_centre_y[ok]
@@ -337,8 +384,10 @@ class _TAEStress:
     def _gaps_accepted(self, rows: np.ndarray) -> np.ndarray:
         """[R] bool: the lane each row wants to move to has an acceptable gap.
 
-        A driver accepts a front and a rear bumper gap of at least ``max(5 m, 0.5 * tau * v)`` with its own time
-        headway tau (s): aggressive drivers cut in closer. Vehicles within 2 m of the target lane's centre count.
+        A driver accepts a front and a rear bumper gap of at least ``max(GAP_MIN_M, GAP_ACCEPT_FRACTION * tau * v)``
+        with its own time headway tau (s) and the speed v of the vehicle behind the gap (its own for the front gap),
+        after ``LANE_CHANGE_S`` seconds of closing at the present speeds: aggressive drivers cut in closer.
+        Vehicles within 2 m of the target lane's centre count.
         """
         s = self.state
         mu, sigma = self.policy.mu, self.policy.sigma
@@ -349,12 +398,15 @@ class _TAEStress:
         in_lane = (np.abs(s.y[None, :] - target_y[:, None]) < 2.0) & others[None, :]
         in_lane[np.arange(len(rows)), rows] = False
         half = 0.5 * (s.length[None, :] + s.length[rows, None])
-        front = np.where(in_lane & (dx >= 0), dx - half, np.inf).min(axis=1)
-        rear_gap = np.where(in_lane & (dx < 0), -dx - half, np.inf)
+        # gaps as they will be at the end of the manoeuvre if everyone keeps their speed
+        closing = s.speed[None, :] - s.speed[rows, None]  # [R, N]: + = the other is faster
+        front_gap = np.where(in_lane & (dx >= 0), dx - half + np.minimum(closing, 0.0) * LANE_CHANGE_S, np.inf)
+        rear_gap = np.where(in_lane & (dx < 0), -dx - half - np.maximum(closing, 0.0) * LANE_CHANGE_S, np.inf)
+        front = front_gap.min(axis=1)
         rear = rear_gap.min(axis=1)
         rear_row = rear_gap.argmin(axis=1)
-        need_front = np.maximum(5.0, 0.5 * tau * s.speed[rows])
-        need_rear = np.maximum(5.0, 0.5 * tau * s.speed[rear_row])
+        need_front = np.maximum(GAP_MIN_M, GAP_ACCEPT_FRACTION * tau * s.speed[rows])
+        need_rear = np.maximum(GAP_MIN_M, GAP_ACCEPT_FRACTION * tau * s.speed[rear_row])
         return (front >= need_front) & (rear >= need_rear)
 
     def _behavior_table(self) -> list[dict]:
@@ -370,7 +422,8 @@ class _TAEStress:
                         "program": str(self.program[r]),
                         "aggressiveness": -u,
                         "headway_s": float(math.exp(mu + sigma * u)),
-                        "intention": "tae" if self.intention[r] < 0 else INTENTIONS[self.intention[r]],
+                        "intention": "free" if self.initial_intention[r] < 0 else INTENTIONS[self.initial_intention[r]],
+                        "lane_change_rates": "data" if self.use_prior_rates[r] else "tae",
                     }
                 )
             out.append(entry)
@@ -383,31 +436,35 @@ class _TAEStress:
         self._update_intentions()
         rows = np.flatnonzero((s.kind == TAE) & s.active & ~s.crashed)
         s.plan_ok[:] = False
+        self.plan_fallback[:] = 0
         self.plan_time = self.time_s
         if not len(rows):
             return
+        self._lane_change_process(rows)
         pending = rows[(self.intention[rows] > 0) & ~self.lane_change_active[rows]]
         if len(pending):
             self.lane_change_active[pending[self._gaps_accepted(pending)]] = True
         commanded = self.intention[rows]
-        model_intention = np.where((commanded > 0) & ~self.lane_change_active[rows], 0, commanded)
+        # free rows and changes still waiting for their gap decode as keep
+        model_intention = np.where(((commanded > 0) & ~self.lane_change_active[rows]) | (commanded < 0), 0, commanded)
         states, mask = self.history.ordered()
         sizes = np.stack([s.length, s.width], 1)
         out = self.policy.plan(states, mask, sizes, rows, self.u_fixed[rows], model_intention, self.v_desired[rows])
         plan = out["plan"]
         finite = out["finite"]
-        effective = np.where(model_intention >= 0, model_intention, out["intention_probs"].argmax(axis=1))
-        keep = finite & (effective == 0)
+        self.change_probs[rows] = out["window_intention_probs"]
+        keep = finite & (model_intention == 0)
         if keep.any():
             plan[keep, :, 1] = self._lane_anchored_lateral(rows[keep], plan[keep, :, 0])
+        change = finite & (model_intention > 0)
+        if change.any():
+            plan[change, :, 1] = self._lane_change_lateral(rows[change], plan[change, :, 1])
         end_ok = np.ones(len(rows), dtype=bool)
         if finite.any():
             end_ok[finite] = self.lanes.lane_exists(plan[finite, -1, 0], plan[finite, -1, 1])
         ok = finite & end_ok
-        if (~finite).any():
-            self.metrics.fallbacks["non_finite_plan"] += int((~finite).sum())
-        if (finite & ~end_ok).any():
-            self.metrics.fallbacks["plan_leaves_road"] += int((finite & ~end_ok).sum())
+        self.plan_fallback[rows[~finite]] = FALLBACK_REASONS.index("non_finite_plan")
+        self.plan_fallback[rows[finite & ~end_ok]] = FALLBACK_REASONS.index("plan_leaves_road")
         good = rows[ok]
         s.plan[good, 0, 0] = s.x[good]
         s.plan[good, 0, 1] = s.y[good]
@@ -431,6 +488,18 @@ class _TAEStress:
         decay = np.exp(-t / LANE_CENTRING_S)[None, :]
         return centre + s.lane_offset[rows, None] * decay
 
+    def _lane_change_lateral(self, rows: np.ndarray, plan_y: np.ndarray) -> np.ndarray:
+        """Lateral reference [R, 30] (m) of lane-change plans: TAE's lateral profile toward the target lane,
+        saturated smoothly (tanh) at the target lane's centre, which TAE's 3 s plans otherwise overshoot."""
+        s = self.state
+        target = self.intention_start_y[rows] + self.intention_dir_y[rows] * self.lanes.width[s.lane[rows].clip(0)]
+        y0 = s.y[rows, None]
+        remaining = (target - s.y[rows])[:, None]
+        d = plan_y - y0
+        same_way = (np.sign(d) == np.sign(remaining)) & (np.abs(remaining) > 0.1)
+        safe_r = np.where(np.abs(remaining) > 0.1, remaining, 1.0)
+        return np.where(same_way, y0 + safe_r * np.tanh(d / safe_r), plan_y)
+
     def _update_intentions(self) -> None:
         """Finish completed lane changes (back to keep) and start route lane changes before a lane ends."""
         s = self.state
@@ -439,10 +508,10 @@ class _TAEStress:
         if len(active):
             shift = (self.lane_centre_y[active] - self.intention_start_y[active]) * self.intention_dir_y[active]
             done = active[shift > 2.0]
-            self.intention[done] = 0
+            self.intention[done] = self.baseline[done]
             self.lane_change_active[done] = False
             self.metrics.lane_changes_done += len(done)
-        rows = np.flatnonzero((s.kind == TAE) & s.active & (s.lane >= 0) & (self.intention <= 0))
+        rows = np.flatnonzero((s.kind == TAE) & s.active & (s.lane >= 0) & ~(self.intention > 0))
         if len(rows):
             lane = s.lane[rows]
             ends = (lt.successor[lane] < 0) & (lt.x_end[lane] < lt.road_end_x - 1.0)
@@ -499,17 +568,27 @@ class _TAEStress:
             return
         lead, gap = self.lead, self.lead_gap
         tracked = bg[(s.kind[bg] == TAE) & s.plan_ok[bg]]
+        reason = self.plan_fallback.copy()
         if len(tracked):
             t = (self.frame - round(self.plan_time * self.config["simulation_frequency"])) * dt
             s.accel[tracked], s.steering[tracked] = traffic.track_plans(s, tracked, t, dt)
+            need = traffic.required_deceleration(s, lead, gap)[tracked]
+            brake = need > EMERGENCY_DECEL_MPS2
+            if brake.any():
+                rows = tracked[brake]
+                s.accel[rows] = np.minimum(s.accel[rows], -need[brake])
+                reason[rows] = FALLBACK_REASONS.index("emergency_braking")
         idm = bg[~((s.kind[bg] == TAE) & s.plan_ok[bg])]
         if len(idm):
             s.accel[idm] = traffic.idm_acceleration(s, lead, gap)[idm]
             s.steering[idm] = traffic.lane_keeping_steering(s, idm, self.lane_heading[idm])
         traffic.bicycle_step(s, bg, dt)
-        bg_tae = bg[s.kind[bg] == TAE]
+        bg_tae = bg[(s.kind[bg] == TAE) & ~s.crashed[bg]]  # crashed vehicles are out of play, not counted
         self.metrics.tae_designated_steps += len(bg_tae)
-        self.metrics.tae_steps += int(s.plan_ok[bg_tae].sum())
+        counts = np.bincount(reason[bg_tae], minlength=len(FALLBACK_REASONS))
+        self.metrics.tae_steps += int(counts[0])
+        for k in np.flatnonzero(counts[1:]) + 1:
+            self.metrics.fallbacks[FALLBACK_REASONS[k]] += int(counts[k])
 
     def _update_lanes(self) -> None:
         s = self.state

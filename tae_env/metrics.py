@@ -72,7 +72,7 @@ class EpisodeMetrics:
         self.ego_offroad_steps = 0
         self.tae_steps = 0  # vehicle-frames of TAE vehicles following a TAE plan
         self.tae_designated_steps = 0  # vehicle-frames of vehicles designated TAE
-        self.fallbacks: Counter = Counter()  # vehicle-intervals that fell back to IDM, by reason
+        self.fallbacks: Counter = Counter()  # TAE vehicle-steps not following their TAE plan, by reason
         self.infeasible_intentions = 0
         self.lane_changes_done = 0
         self.headway_counts = np.zeros(len(HEADWAY_BINS_S) - 1, dtype=np.int64)

@@ -60,6 +60,15 @@ class TAEPolicy:
         self.sigma = float(model.cfg.agg_sigma)
         self.intention_prior = np.asarray(model.cfg.intention_prior, dtype=float)
 
+    def calibrated_intentions(self, probs: np.ndarray) -> np.ndarray:
+        """[B, 3] intention probabilities of a 5 s window from the encoder's [B, 3].
+
+        TAE's intention head is trained with inverse-square-root class weights, which inflates the rare lane-change
+        classes by ``1 / sqrt(prior)``; multiplying by ``sqrt(prior)`` and renormalizing undoes it.
+        """
+        w = probs * np.sqrt(self.intention_prior)[None, :]
+        return w / w.sum(axis=1, keepdims=True)
+
     @torch.inference_mode()
     def plan(
         self,
@@ -83,8 +92,9 @@ class TAEPolicy:
 
         Returns:
             ``plan`` [B, 30, 2] world positions every 0.1 s (m), ``u`` [B] encoded score of ln tau,
-            ``intention_probs`` [B, 3], ``finite`` [B] bool (the plan has no NaN or inf), ``v_desired`` [B] the
-            desired speeds decoded with (m/s).
+            ``intention_probs`` [B, 3] (encoder), ``window_intention_probs`` [B, 3] (calibrated to the data's
+            class frequencies, see :meth:`calibrated_intentions`), ``finite`` [B] bool (the plan has no NaN or
+            inf), ``v_desired`` [B] the desired speeds decoded with (m/s).
         """
         st = torch.as_tensor(states, dtype=torch.float32)
         tgt = torch.as_tensor(targets, dtype=torch.long)
@@ -114,10 +124,12 @@ class TAEPolicy:
         rel, vd = m.decode_with_speed(latents, x, lead, given)
         plan = rel.numpy().astype(np.float64) + states[targets, -1, None, :2]
         finite = np.isfinite(plan).all(axis=(1, 2)) & np.isfinite(u_enc.numpy())
+        probs = enc["z_int"].numpy().astype(np.float64)
         return {
             "plan": plan,
+            "window_intention_probs": self.calibrated_intentions(probs),
             "u": u_enc.numpy().astype(np.float64),
-            "intention_probs": enc["z_int"].numpy().astype(np.float64),
+            "intention_probs": probs,
             "finite": finite,
             "v_desired": vd.numpy().astype(np.float64),
         }

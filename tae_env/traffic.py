@@ -21,8 +21,9 @@ PLAN_DT_S = 0.1
 K_SPEED, K_POSITION, K_HEADING, LATERAL_OMEGA = 1.5, 0.6, 2.7, 1.5
 #: IDM parameters (highway-env's defaults; gaps are bumper to bumper).
 IDM_ACCEL, IDM_BRAKE, IDM_GAP_M, IDM_HEADWAY_S, IDM_DELTA = 3.0, 5.0, 5.0, 1.5, 4.0
-#: Lateral distance (m) within which a vehicle ahead counts as the leader (as TAE's leader rule).
-LEADER_LATERAL_M = 1.8
+#: Lateral margin (m) beyond touching widths within which a vehicle ahead counts as the leader, so that followers
+#: react to a vehicle that is changing into their lane once it is half way over.
+LEADER_LATERAL_MARGIN_M = 0.5
 HISTORY_STEPS = 20
 
 
@@ -107,11 +108,13 @@ class HistoryBuffer:
 def leaders(s: TrafficState) -> tuple[np.ndarray, np.ndarray]:
     """Leader row of every row (-1 = none) and the bumper-to-bumper gap to it (m, inf without a leader).
 
-    The leader is the nearest active vehicle ahead along x within ``LEADER_LATERAL_M`` laterally.
+    The leader is the nearest active vehicle ahead along x whose lateral distance is under half the two widths plus
+    ``LEADER_LATERAL_MARGIN_M``.
     """
     dx = s.x[None, :] - s.x[:, None]  # [i, j]: j ahead of i
     dy = np.abs(s.y[None, :] - s.y[:, None])
-    ok = (dx > 0) & (dy < LEADER_LATERAL_M) & s.active[None, :]
+    reach = 0.5 * (s.width[None, :] + s.width[:, None]) + LEADER_LATERAL_MARGIN_M
+    ok = (dx > 0) & (dy < reach) & s.active[None, :]
     dist = np.where(ok, dx, np.inf)
     lead = dist.argmin(axis=1)
     has = np.isfinite(dist[np.arange(s.n), lead])
@@ -127,6 +130,16 @@ def idm_acceleration(s: TrafficState, lead: np.ndarray, gap: np.ndarray) -> np.n
     desired = IDM_GAP_M + np.maximum(0.0, v * IDM_HEADWAY_S + v * dv / (2.0 * np.sqrt(IDM_ACCEL * IDM_BRAKE)))
     inter = np.where(lead >= 0, IDM_ACCEL * (desired / np.maximum(gap, 0.5)) ** 2, 0.0)
     return free - inter
+
+
+def required_deceleration(s: TrafficState, lead: np.ndarray, gap: np.ndarray, margin_m: float = 2.0) -> np.ndarray:
+    """[N] constant deceleration (m/s^2, >= 0) that stops the closing on each row's leader ``margin_m`` short of it:
+    ``dv^2 / (2 (gap - margin))`` for closing speed dv > 0, else 0."""
+    dv = np.where(lead >= 0, s.speed - s.speed[lead.clip(0)], 0.0)
+    room = np.where(lead >= 0, gap, np.inf) - margin_m
+    need = dv * dv / (2.0 * np.maximum(room, 0.05))
+    need = np.where(room <= 0.0, MAX_BRAKE_MPS2, need)  # inside the margin and still closing: full braking
+    return np.where(dv > 0, need, 0.0)
 
 
 def steering_for_yaw_rate(yaw_rate: np.ndarray, speed: np.ndarray, length: np.ndarray) -> np.ndarray:
