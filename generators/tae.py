@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as fnn
@@ -332,6 +333,15 @@ def car_following_rollout(
     x = torch.zeros_like(v_now)
     xs = [x]
     relax = relax_s.clamp(min=h)
+    if not torch.is_grad_enabled():  # inference: the same integration in numpy, a few times faster on CPU
+        out = _car_following_numpy(
+            *(a.detach().cpu().numpy().astype(np.float64) for a in (v_now, gap_now, lead_speed, tau, v_desired, relax)),
+            steps,
+            n_sub,
+            h,
+            min_gap_m,
+        )
+        return torch.as_tensor(out, dtype=v_now.dtype, device=v_now.device)
     for _ in range(n_sub):
         v_opt = torch.minimum(v_desired, gap.clamp(min=min_gap_m) / tau)
         acc = (v_opt - v) / relax
@@ -346,6 +356,38 @@ def car_following_rollout(
     t = torch.arange(1, steps + 1, dtype=v_now.dtype, device=v_now.device) * DT_S / h
     lo = t.floor().long().clamp(max=n_sub - 1)
     frac = (t - lo.to(t.dtype)).view(1, -1)
+    return coarse[:, lo] * (1 - frac) + coarse[:, lo + 1] * frac
+
+
+def _car_following_numpy(
+    v_now: np.ndarray,
+    gap: np.ndarray,
+    lead_speed: np.ndarray,
+    tau: np.ndarray,
+    v_desired: np.ndarray,
+    relax: np.ndarray,
+    steps: int,
+    n_sub: int,
+    h: float,
+    min_gap_m: float,
+) -> np.ndarray:
+    """Numpy twin of :func:`car_following_rollout`'s loop (same law and integration) -> [B, steps]."""
+    v = np.maximum(v_now, 0.0)
+    x = np.zeros_like(v)
+    xs = [x]
+    for _ in range(n_sub):
+        acc = (np.minimum(v_desired, np.maximum(gap, min_gap_m) / tau) - v) / relax
+        acc = np.where(acc > 0, 3.0 * np.tanh(acc / 3.0), 8.0 * np.tanh(acc / 8.0))
+        v_next = np.maximum(v + acc * h, 0.0)
+        step = 0.5 * (v + v_next) * h
+        x = x + step
+        gap = gap + lead_speed * h - step
+        v = v_next
+        xs.append(x)
+    coarse = np.stack(xs, axis=1)
+    t = np.arange(1, steps + 1) * DT_S / h
+    lo = np.minimum(np.floor(t).astype(np.int64), n_sub - 1)
+    frac = (t - lo)[None, :]
     return coarse[:, lo] * (1 - frac) + coarse[:, lo + 1] * frac
 
 

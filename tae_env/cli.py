@@ -179,8 +179,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_bench_throughput(args: argparse.Namespace) -> int:
     from benchmarks.throughput import run
 
-    argv = sys.argv[1:]
-    run(args, argv, command="tae-stress " + " ".join(argv))
+    argv = ["--seconds", f"{args.seconds:g}", "--rounds", str(args.rounds), "--counts", *map(str, args.counts)]
+    argv += ["--seed", str(args.seed)] + (["--json", args.json] if args.json else [])
+    run(args, argv, command="tae-stress bench throughput " + " ".join(argv))
     return 0
 
 
@@ -372,9 +373,9 @@ def build_parser() -> argparse.ArgumentParser:
     tp = bsub.add_parser(
         "throughput",
         help="env steps/s of TAE-Stress-v0 against highway-v0 and highway-fast-v0",
-        description=throughput_doc.split("\n\n")[0].replace("\n", " ")
+        description=throughput_doc.replace("``", "").split("\n\n")[0].replace("\n", " ")
         + " "
-        + throughput_doc.split("\n\n")[1].replace("\n", " "),
+        + throughput_doc.replace("``", "").split("\n\n")[1].replace("\n", " "),
     )
     add_throughput_arguments(tp)
     tp.set_defaults(func=_cmd_bench_throughput)

@@ -191,9 +191,11 @@ def write_video(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: floa
 
 
 def summarize_behaviors(behaviors: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Counts per controller and intention and the min / median / max aggressiveness (sigma) of the TAE vehicles."""
+    """Counts per controller, intention and program, and min / median / max aggressiveness (sigma) and desired time
+    headway (s) of the TAE vehicles (``behaviors`` as in the reset info or ``episode_metrics``)."""
     controllers = Counter(str(b.get("controller")) for b in behaviors)
     intentions = Counter(str(b["intention"]) for b in behaviors if b.get("controller") == "tae")
+    programs = Counter(str(b["program"]) for b in behaviors if b.get("controller") == "tae")
     scores = [float(b["aggressiveness"]) for b in behaviors if b.get("aggressiveness") is not None]
     scores = [s for s in scores if math.isfinite(s)]
     headways = [float(b["headway_s"]) for b in behaviors if b.get("headway_s") is not None]
@@ -202,6 +204,7 @@ def summarize_behaviors(behaviors: Sequence[Mapping[str, Any]]) -> dict[str, Any
         "vehicles": len(behaviors),
         "controllers": dict(sorted(controllers.items())),
         "intentions": dict(sorted(intentions.items())),
+        "programs": dict(sorted(programs.items())),
         "aggressiveness": None,
         "headway_s": None,
     }
@@ -241,7 +244,9 @@ def behaviors_table(summary: Mapping[str, Any]) -> str:
     """The behavior summary of :func:`summarize_behaviors` as a markdown table."""
     lines = ["| background vehicles | value |", "|---|---|", f"| spawned | {summary['vehicles']} |"]
     lines.append(f"| per controller | {_format_value(summary['controllers'])} |")
-    lines.append(f"| TAE intentions | {_format_value(summary['intentions'])} |")
+    note = " (tae = TAE's own, encoded at every replan)" if "tae" in summary["intentions"] else ""
+    lines.append(f"| TAE intentions{note} | {_format_value(summary['intentions'])} |")
+    lines.append(f"| TAE behavior programs | {_format_value(summary['programs'])} |")
     for key, label in (("aggressiveness", "aggressiveness (sigma)"), ("headway_s", "desired time headway (s)")):
         stats = summary[key]
         text = "n/a" if stats is None else f"{stats['min']:.2f} / {stats['median']:.2f} / {stats['max']:.2f}"

@@ -1,0 +1,251 @@
+"""Closed-loop realism and controllability of TAE-Stress traffic with highway-env's IDM+MOBIL vehicle as the ego.
+
+``realism``: N episodes with ``sample`` behaviors: TAE control share of vehicle-steps, episodes with
+background-vs-background collisions, off-road vehicle-steps, and the KL divergence between the histogram of the TAE
+vehicles' realized time headways (steady following, 0-6 s) and TAE's log-normal prior over the same bins.
+
+``sweep``: the aggressiveness offsets -3 ... +1.5 over the same seeds: mean realized time headway, and the ego's
+risky (minimum distance < 0.5 m) and collision rates with Wilson 95% intervals.
+
+    python -m benchmarks.closed_loop realism --episodes 200 --json benchmarks/results/closed_loop_realism.json
+    python -m benchmarks.closed_loop sweep --episodes 100 --json benchmarks/results/closed_loop_sweep.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+from scipy import stats
+from tqdm import tqdm
+
+from benchmarks.report import header, publish
+
+IDM_EGO = "highway_env.vehicle.behavior.IDMVehicle"
+OFFSETS = (-3.0, -2.0, -1.0, 0.0, 0.5, 1.0, 1.5)
+SUMMARY_KEYS = (
+    "collision",
+    "at_fault",
+    "collision_type",
+    "risky",
+    "min_distance",
+    "min_ttc",
+    "background_collisions",
+    "offroad_steps",
+    "offroad_share",
+    "tae_control_share",
+    "fallbacks",
+    "lane_changes_done",
+    "mean_time_headway",
+    "time_headway_samples",
+    "frames",
+)
+
+_ENV = None
+
+
+def _init_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def run_episode(task: tuple[str, dict, int, dict]) -> dict:
+    """One episode of ``env_id`` with ``behavior`` and ``seed``; returns the episode metrics (no per-vehicle list),
+    plus the vehicle-step counts behind the shares."""
+    import gymnasium as gym
+
+    import tae_env  # noqa: F401  (registers the ids)
+
+    global _ENV
+    env_id, behavior, seed, config = task
+    key = (env_id, tuple(sorted(config.items())))
+    if _ENV is None or _ENV[0] != key:
+        _ENV = (key, gym.make(env_id, config={"ego_vehicle_type": IDM_EGO, **config}).unwrapped)
+    env = _ENV[1]
+    env.reset(seed=seed, options={"behavior": behavior})
+    done = False
+    while not done:
+        *_, terminated, truncated, info = env.step(1)
+        done = terminated or truncated
+    m = info["episode_metrics"]
+    out = {k: m[k] for k in SUMMARY_KEYS}
+    out["seed"] = seed
+    out["headway_counts"] = m["time_headway_hist"]["counts"]
+    out["headway_bins_s"] = m["time_headway_hist"]["bins_s"]
+    out["tae_steps"] = env.metrics.tae_steps
+    out["tae_designated_steps"] = env.metrics.tae_designated_steps
+    out["background_steps"] = env.metrics.background_steps
+    out["headway_sum"] = env.metrics.headway_sum
+    return out
+
+
+def _run_all(tasks: list, workers: int, desc: str) -> list[dict]:
+    if workers <= 1:
+        _init_worker()
+        return [run_episode(t) for t in tqdm(tasks, desc=desc)]
+    with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker) as pool:
+        return list(tqdm(pool.map(run_episode, tasks, chunksize=4), total=len(tasks), desc=desc))
+
+
+def wilson(successes: int, n: int) -> list[float]:
+    """Wilson 95% interval of a rate."""
+    if n == 0:
+        return [float("nan"), float("nan")]
+    ci = stats.binomtest(successes, n).proportion_ci(confidence_level=0.95, method="wilson")
+    return [float(ci.low), float(ci.high)]
+
+
+def prior_histogram(bins_s: np.ndarray, mu: float, sigma: float) -> np.ndarray:
+    """Probabilities of the log-normal prior LN(mu, sigma) in the bins, renormalized to the bins' range."""
+    cdf = stats.lognorm.cdf(bins_s, s=sigma, scale=np.exp(mu))
+    p = np.diff(cdf)
+    return p / p.sum()
+
+
+def realism(args: argparse.Namespace) -> dict:
+    from tae_env.tae_policy import load_model
+
+    tasks = [(args.env, {"program": "sample"}, args.seed + i, {}) for i in range(args.episodes)]
+    t0 = time.perf_counter()
+    eps = _run_all(tasks, args.workers, "sample episodes")
+    wall = time.perf_counter() - t0
+    model, _ = load_model(None)
+    bins = np.asarray(eps[0]["headway_bins_s"])
+    counts = np.sum([e["headway_counts"] for e in eps], axis=0).astype(float)
+    realized = counts / counts.sum()
+    prior = prior_histogram(bins, model.cfg.agg_mu, model.cfg.agg_sigma)
+    eps_ = 1e-9
+    kl = float(np.sum(realized * np.log((realized + eps_) / (prior + eps_))))
+    share = sum(e["tae_steps"] for e in eps) / max(sum(e["tae_designated_steps"] for e in eps), 1)
+    bg_eps = sum(e["background_collisions"] > 0 for e in eps)
+    offroad = sum(e["offroad_steps"] for e in eps) / max(sum(e["background_steps"] for e in eps), 1)
+    fallbacks: dict[str, int] = {}
+    for e in eps:
+        for k, v in e["fallbacks"].items():
+            fallbacks[k] = fallbacks.get(k, 0) + v
+    result = {
+        **header("closed_loop", None),
+        "mode": "realism",
+        "env": args.env,
+        "ego": IDM_EGO,
+        "episodes": len(eps),
+        "seeds": [args.seed, args.seed + args.episodes - 1],
+        "wall_s": wall,
+        "tae_control_share": share,
+        "fallback_vehicle_steps": fallbacks,
+        "background_collision_episodes": bg_eps,
+        "background_collision_episode_rate": bg_eps / len(eps),
+        "background_collision_episode_rate_ci95": wilson(bg_eps, len(eps)),
+        "offroad_vehicle_step_share": offroad,
+        "lane_changes_per_episode": float(np.mean([e["lane_changes_done"] for e in eps])),
+        "ego_collision_rate": float(np.mean([e["collision"] for e in eps])),
+        "ego_risky_rate": float(np.mean([e["risky"] for e in eps])),
+        "headway": {
+            "samples": int(counts.sum()),
+            "bins_s": bins.tolist(),
+            "realized": realized.tolist(),
+            "prior": prior.tolist(),
+            "kl_realized_vs_prior": kl,
+            "realized_median_s": float(bins[np.searchsorted(np.cumsum(realized), 0.5)]),
+            "prior_lognormal": {"mu": model.cfg.agg_mu, "sigma": model.cfg.agg_sigma},
+        },
+        "acceptance": {
+            "tae_control_share>=0.99": share >= 0.99,
+            "background_collision_episodes<=2%": bg_eps / len(eps) <= 0.02,
+            "offroad_vehicle_steps<=0.1%": offroad <= 0.001,
+            "headway_kl<=0.1": kl <= 0.1,
+        },
+    }
+    print("\n| metric | value | target |\n|---|---|---|")
+    print(f"| TAE control share of vehicle-steps | {share:.4%} | >= 99% |")
+    print(f"| episodes with background collisions | {bg_eps}/{len(eps)} ({bg_eps / len(eps):.1%}) | <= 2% |")
+    print(f"| off-road vehicle-steps | {offroad:.4%} | <= 0.1% |")
+    print(f"| KL(realized headways, prior) | {kl:.4f} | <= 0.1 |")
+    return result
+
+
+def sweep(args: argparse.Namespace) -> dict:
+    offsets = args.offsets
+    seeds = range(args.seed, args.seed + args.episodes)
+    tasks = [(args.env, {"program": "sweep", "offset": off}, seed, {}) for off in offsets for seed in seeds]
+    t0 = time.perf_counter()
+    eps = _run_all(tasks, args.workers, "sweep episodes")
+    wall = time.perf_counter() - t0
+    rows = []
+    for k, off in enumerate(offsets):
+        group = eps[k * args.episodes : (k + 1) * args.episodes]
+        n = len(group)
+        samples = sum(e["time_headway_samples"] for e in group)
+        mean_hw = sum(e["headway_sum"] for e in group) / max(samples, 1)
+        risky = sum(e["risky"] for e in group)
+        col = sum(e["collision"] for e in group)
+        fault = sum(e["at_fault"] for e in group)
+        bg = sum(e["background_collisions"] > 0 for e in group)
+        rows.append(
+            {
+                "offset": off,
+                "episodes": n,
+                "mean_time_headway_s": mean_hw,
+                "headway_samples": samples,
+                "risky_rate": risky / n,
+                "risky_rate_ci95": wilson(risky, n),
+                "collision_rate": col / n,
+                "collision_rate_ci95": wilson(col, n),
+                "at_fault_rate": fault / n,
+                "background_collision_episode_rate": bg / n,
+                "min_ttc_median_s": float(np.median([e["min_ttc"] for e in group])),
+                "lane_changes_per_episode": float(np.mean([e["lane_changes_done"] for e in group])),
+            }
+        )
+    hw = [r["mean_time_headway_s"] for r in rows]
+    risky = [r["risky_rate"] for r in rows]
+    rises = risky[-1] > risky[0] and all(b >= a for a, b in zip(risky, risky[1:], strict=False))
+    result = {
+        **header("closed_loop", None),
+        "mode": "sweep",
+        "env": args.env,
+        "ego": IDM_EGO,
+        "seeds": [args.seed, args.seed + args.episodes - 1],
+        "wall_s": wall,
+        "rows": rows,
+        "acceptance": {
+            "headway_falls_strictly": bool(all(a > b for a, b in zip(hw, hw[1:], strict=False))),
+            "risky_rate_rises": bool(rises),
+        },
+    }
+    print("\n| offset (sigma) | mean headway (s) | risky rate [95% CI] | collision [95% CI] | at fault | bg coll |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        rl, rh = r["risky_rate_ci95"]
+        cl, ch = r["collision_rate_ci95"]
+        print(
+            f"| {r['offset']:+.1f} | {r['mean_time_headway_s']:.3f} | {r['risky_rate']:.1%} [{rl:.1%}, {rh:.1%}] | "
+            f"{r['collision_rate']:.1%} [{cl:.1%}, {ch:.1%}] | {r['at_fault_rate']:.1%} | "
+            f"{r['background_collision_episode_rate']:.1%} |"
+        )
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="mode", required=True)
+    for name in ("realism", "sweep"):
+        p = sub.add_parser(name)
+        p.add_argument("--env", default="TAE-Stress-v0")
+        p.add_argument("--episodes", type=int, default=200 if name == "realism" else 100, help="episodes per setting")
+        p.add_argument("--seed", type=int, default=0, help="first seed")
+        p.add_argument("--workers", type=int, default=2, help="worker processes")
+        p.add_argument("--json", help="write the result here")
+        if name == "sweep":
+            p.add_argument("--offsets", type=float, nargs="+", default=list(OFFSETS))
+    args = parser.parse_args(argv)
+    result = realism(args) if args.mode == "realism" else sweep(args)
+    publish(result, args.json)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,147 @@
+"""The ``tae-stress demo`` episode with its video, and the throughput benchmark at tiny settings."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+
+from tae_env.cli import main
+from tae_env.demo import behavior_spec, metrics_table, run_demo, summarize_behaviors
+
+
+def test_demo_writes_gif_with_visible_first_frame(tmp_path, capsys):
+    from PIL import Image
+
+    video = tmp_path / "clips" / "demo.gif"
+    argv = ["demo", "--vehicles", "5", "--duration", "2", "--seed", "1", "--show-plans", "--video", str(video)]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "| metric | value |" in out and "| collision |" in out and "per controller" in out
+    assert "time_headway_hist" not in out and "'behaviors'" not in out
+    assert video.stat().st_size > 0
+    assert not [p for p in video.parent.iterdir() if p != video]  # no temporary file left
+    with Image.open(video) as gif:
+        assert gif.n_frames == 3  # the reset frame and one per step (1 Hz policy, 2 s)
+        gif.seek(0)
+        first = np.asarray(gif.convert("RGB"))
+    assert first.ndim == 3 and first.max() > 0 and first.std() > 0
+
+
+def test_demo_sweep_with_keep_ego_returns_metrics():
+    spec = behavior_spec("sweep", offset=1.0, intention="keep", affected="2")
+    result = run_demo(behavior=spec, ego="keep", vehicles=5, duration=2.0, seed=0)
+    assert result["steps"] == 2 and result["video"] is None
+    assert result["metrics"]["vehicles_spawned"] == 5
+    summary = result["behavior_summary"]
+    assert sum(summary["controllers"].values()) == 5
+    assert summary["programs"].get("sweep", 0) <= 2
+    assert "behaviors" not in metrics_table(result["metrics"])
+
+
+def test_demo_random_ego_on_merge_road():
+    result = run_demo(env_id="TAE-Stress-Merge-v0", ego="random", vehicles=3, duration=2.0, seed=3)
+    assert 1 <= result["steps"] <= 2 and "collision" in result["metrics"]
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["demo", "--video", "out.avi"], "unsupported extension '.avi'; use .gif or .mp4"),
+        (["demo", "--env", "highway-v9"], "unknown env id 'highway-v9'"),
+        (["demo", "--vehicles", "-1"], "--vehicles -1: expected an integer >= 0"),
+        (["demo", "--offset", "1"], "--offset and --intention apply to --behavior sweep only"),
+        (["demo", "--affected", "-2"], "expected 'all' or an integer k >= 0"),
+        (["demo", "--behavior", "fixed"], "--behavior fixed needs --values"),
+    ],
+)
+def test_demo_bad_input_is_a_clear_error(argv, message, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("tae-stress: error: ") and message in err
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.skipif(importlib.util.find_spec("imageio") is not None, reason="imageio is installed")
+def test_mp4_without_imageio_says_what_to_install(tmp_path, capsys):
+    assert main(["demo", "--video", str(tmp_path / "out.mp4")]) == 2
+    assert "pip install imageio[ffmpeg]" in capsys.readouterr().err
+
+
+def test_demo_fixed_values_from_json(tmp_path):
+    values = tmp_path / "values.json"
+    values.write_text('[{"aggressiveness": 2.0, "intention": "keep"}, {"headway_s": 3.0, "intention": "keep"}]')
+    assert main(["demo", "--behavior", "fixed", "--values", str(values), "--vehicles", "3", "--duration", "1"]) == 0
+
+
+def test_summarize_behaviors_counts_and_range():
+    behaviors = [
+        {
+            "id": 1,
+            "controller": "tae",
+            "program": "sample",
+            "aggressiveness": -1.0,
+            "headway_s": 3.0,
+            "intention": "keep",
+        },
+        {
+            "id": 2,
+            "controller": "tae",
+            "program": "sample",
+            "aggressiveness": 2.0,
+            "headway_s": 1.0,
+            "intention": "left",
+        },
+        {
+            "id": 3,
+            "controller": "tae",
+            "program": "sample",
+            "aggressiveness": 0.5,
+            "headway_s": 2.0,
+            "intention": "keep",
+        },
+        {"id": 4, "controller": "idm"},
+    ]
+    summary = summarize_behaviors(behaviors)
+    assert summary["controllers"] == {"idm": 1, "tae": 3}
+    assert summary["intentions"] == {"keep": 2, "left": 1}
+    assert summary["aggressiveness"] == {"min": -1.0, "median": 0.5, "max": 2.0}
+
+
+def test_throughput_benchmark_tiny_run():
+    from benchmarks.throughput import markdown_table, measure_throughput
+
+    result = measure_throughput(seconds=0.5, rounds=1, counts=[5], seed=0, log=None)
+    assert set(result) >= {"settings", "notes", "runs", "targets"}
+    envs = {(r["env"], r["vehicles"]) for r in result["runs"]}
+    assert envs == {("TAE-Stress-v0", 5), ("highway-v0", 5), ("highway-fast-v0", 20)}
+    for run in result["runs"]:
+        assert len(run["steps_per_s_rounds"]) == 1 and run["steps_per_s_median"] > 0 and run["steps"] > 0
+    tae = next(r for r in result["runs"] if r["env"] == "TAE-Stress-v0")
+    assert tae["ratio_to_highway_v0"] > 0 and tae["ratio_to_highway_fast_v0"] is None
+    assert all(t["pass"] is None for t in result["targets"])  # 20 and 50 vehicles were not measured
+    table = markdown_table(result)
+    assert "| TAE-Stress-v0 | 5 |" in table and "every vehicle pair" in table
+
+
+def test_throughput_rejects_bad_settings():
+    from benchmarks.throughput import measure_throughput
+
+    with pytest.raises(ValueError, match="--rounds"):
+        measure_throughput(seconds=0.5, rounds=0, counts=[5], log=None)
+    with pytest.raises(ValueError, match="--counts"):
+        measure_throughput(seconds=0.5, rounds=1, counts=[-3], log=None)
+
+
+def test_bench_throughput_cli_writes_json_with_its_command(tmp_path, capsys):
+    import json
+
+    out = tmp_path / "throughput.json"
+    argv = ["bench", "throughput", "--seconds", "0.3", "--rounds", "1", "--counts", "3", "--json", str(out)]
+    assert main(argv) == 0
+    result = json.loads(out.read_text())
+    assert result["benchmark"] == "throughput" and result["command"].startswith("tae-stress bench throughput ")
+    assert result["settings"]["counts"] == [3] and all(r["steps_per_s_median"] > 0 for r in result["runs"])
+    assert "| highway-fast-v0 | 20 |" in capsys.readouterr().out
