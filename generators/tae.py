@@ -204,8 +204,29 @@ class Attention(nn.Module):
     def forward(self, query: torch.Tensor, keys: torch.Tensor, rel_pos: torch.Tensor, mask: torch.Tensor):
         """query [B, Dq], keys [B, N, Dk], rel_pos [B, N, 2] (m), mask [B, N] -> [B, dim]."""
         kin = torch.cat([keys, rel_pos / POS_SCALE_M], dim=-1)
-        k = torch.cat([self.null.expand(keys.shape[0], 1, -1), self.k(kin)], dim=1)
-        v = torch.cat([self.null.expand(keys.shape[0], 1, -1), self.v(kin)], dim=1)
+        return self._attend(query, self.k(kin), self.v(kin), mask)
+
+    def project_keys(self, keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Key and value projections [..., dim] of the key features alone (with the biases), so that keys shared
+        by many queries are projected once; finish with :meth:`forward_projected`."""
+        d = keys.shape[-1]
+        k = fnn.linear(keys, self.k.weight[:, :d], self.k.bias)
+        v = fnn.linear(keys, self.v.weight[:, :d], self.v.bias)
+        return k, v
+
+    def forward_projected(
+        self, query: torch.Tensor, k_part: torch.Tensor, v_part: torch.Tensor, rel_pos: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
+        """As :meth:`forward` with gathered :meth:`project_keys` outputs k_part, v_part [B, N, dim]."""
+        rel = rel_pos / POS_SCALE_M
+        d = self.k.weight.shape[1] - 2
+        k = k_part + fnn.linear(rel, self.k.weight[:, d:])
+        v = v_part + fnn.linear(rel, self.v.weight[:, d:])
+        return self._attend(query, k, v, mask)
+
+    def _attend(self, query: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        k = torch.cat([self.null.expand(k.shape[0], 1, -1), k], dim=1)
+        v = torch.cat([self.null.expand(v.shape[0], 1, -1), v], dim=1)
         ok = torch.cat([torch.ones_like(mask[:, :1]), mask], dim=1)
         logits = (self.q(query).unsqueeze(1) * k).sum(-1) * self.scale
         logits = logits.masked_fill(~ok, float("-inf"))
@@ -333,7 +354,7 @@ def car_following_rollout(
     x = torch.zeros_like(v_now)
     xs = [x]
     relax = relax_s.clamp(min=h)
-    if not torch.is_grad_enabled():  # inference: the same integration in numpy, a few times faster on CPU
+    if not torch.is_grad_enabled() and not torch.jit.is_tracing():  # inference: the same law in numpy, faster on CPU
         out = _car_following_numpy(
             *(a.detach().cpu().numpy().astype(np.float64) for a in (v_now, gap_now, lead_speed, tau, v_desired, relax)),
             steps,
@@ -541,6 +562,7 @@ def scene_context(
     neighbour_radius_m: float = 80.0,
     lane_radius_m: float = 60.0,
     lane_feats: torch.Tensor | None = None,
+    lane_kv: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Context features of many agents of ONE scene in a single batched pass (the closed-loop path).
 
@@ -554,6 +576,7 @@ def scene_context(
         lane_nodes: [L, 5] world-frame lane segments (x, y, dir_x, dir_y, width); lane_rel: [L, 4] relations.
         targets: [B] long, the vehicles to encode.
         lane_feats: [L, D] output of :func:`encode_lane_graph` for these lane nodes, if already computed.
+        lane_kv: the actor-map attention's ``project_keys(lane_feats)`` for these nodes, if already computed.
 
     Returns:
         x [B, D] and the leader state of each target (see :func:`leader_state`).
@@ -586,14 +609,14 @@ def scene_context(
             "target_hist": states[targets, -1:, :],
         }
     )
-    x = f.combine(
-        actor[targets],
-        actor[nidx],
-        nbr_rel[..., :2],
-        nbr_ok,
-        lanes[lidx],
-        lane_nodes[lidx, :2] - tpos.unsqueeze(1),
-        lane_ok,
-        lead,
+    # keys shared by many targets are projected once per vehicle / lane node, then gathered
+    if lane_kv is None:
+        lane_kv = f.actor_map.project_keys(lanes)
+    actor_kv = f.actor_actor.project_keys(actor)
+    target = actor[targets]
+    map_ctx = f.actor_map.forward_projected(
+        target, lane_kv[0][lidx], lane_kv[1][lidx], lane_nodes[lidx, :2] - tpos.unsqueeze(1), lane_ok
     )
+    actor_ctx = f.actor_actor.forward_projected(target, actor_kv[0][nidx], actor_kv[1][nidx], nbr_rel[..., :2], nbr_ok)
+    x = f.fuse(torch.cat([target, map_ctx, actor_ctx, leader_features(lead)], dim=-1))
     return x, lead

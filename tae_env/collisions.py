@@ -99,11 +99,16 @@ def nearest_outline(
     length: np.ndarray,
     width: np.ndarray,
     active: np.ndarray,
+    disjoint: bool = False,
+    below: float = float("inf"),
 ) -> tuple[float, int]:
     """Smallest distance (m) between the outline of vehicle ``row`` and any other active vehicle's (0 on overlap).
 
     Exact for the minimum: outlines are compared only for vehicles whose bounding-circle lower bound is below the
-    smallest centre distance, which is an upper bound of the answer.
+    smallest centre distance, which is an upper bound of the answer. ``disjoint=True`` states that no outline
+    overlaps ``row``'s (known from :func:`colliding_pairs`) and skips the overlap test. With ``below``, only a
+    distance under it is of interest: if no bounding-circle lower bound is under it, the smallest lower bound is
+    returned with partner -1 (the caller keeps a running minimum under ``below``).
 
     Returns:
         (distance, partner row); (inf, -1) when no other vehicle is active.
@@ -115,6 +120,8 @@ def nearest_outline(
     centre = np.hypot(x[others] - x[row], y[others] - y[row])
     radius = 0.5 * np.hypot(length, width)
     lower = centre - radius[others] - radius[row]  # bounding circles
+    if lower.min() >= below:
+        return float(lower.min()), -1
     upper = centre - 0.5 * (np.minimum(length[others], width[others]) + min(length[row], width[row]))  # inscribed
     cand = others[lower <= max(upper.min(), 0.0)]
     me = corners(
@@ -124,9 +131,10 @@ def nearest_outline(
     d1 = _point_segment_distance(me[None, :, None, :], ot[:, None, :, :], np.roll(ot, -1, axis=1)[:, None, :, :])
     d2 = _point_segment_distance(ot[:, :, None, :], me[None, None, :, :], np.roll(me, -1, axis=0)[None, None, :, :])
     d = np.minimum(d1.min(axis=(1, 2)), d2.min(axis=(1, 2)))
-    k = len(cand)
-    overlap = overlap_sat(np.broadcast_to(me, (k, 4, 2)), ot, np.full(k, heading[row]), heading[cand])
-    d = np.where(overlap, 0.0, d)
+    if not disjoint:
+        k = len(cand)
+        overlap = overlap_sat(np.broadcast_to(me, (k, 4, 2)), ot, np.full(k, heading[row]), heading[cand])
+        d = np.where(overlap, 0.0, d)
     best = int(np.argmin(d))
     return float(d[best]), int(cand[best])
 

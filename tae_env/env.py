@@ -181,6 +181,7 @@ class _TAEStress:
         self._spawn()
         self.metrics = EpisodeMetrics(self.config["risky_distance"])
         self.frame = 0
+        self._ego_touching = False
         self._assign_behaviors()
         self._replan()
 
@@ -230,9 +231,10 @@ class _TAEStress:
         n = len(rows) + len(obstacles)
         s = TrafficState(n)
         chain_all = np.concatenate([[ego_chain], chain_of])
-        for r_new, r_old in enumerate(rows):
-            s.x[r_new] = xs[r_old]
-            s.y[r_new] = lt.chain_centre(chains[chain_all[r_old]], np.array([xs[r_old]]))[0]
+        s.x[: len(rows)] = xs[rows]
+        for c, chain in enumerate(chains):
+            on = chain_all[rows] == c
+            s.y[: len(rows)][on] = lt.chain_centre(chain, xs[rows][on])
         s.speed[: len(rows)] = speed_all[rows]
         s.active[: len(rows)] = True
         s.kind[0] = EGO
@@ -292,6 +294,7 @@ class _TAEStress:
         self.intention_start_y = np.zeros(n)
         self.lane_change_active = np.zeros(n, dtype=bool)  # the change found its gap and is under way
         self.v_desired = np.full(n, np.nan)
+        self._reset_context = None
         self.change_probs = np.zeros((n, 3))
         self.change_probs[:, 0] = 1.0
         self.initial_intention = np.full(n, -1, dtype=np.int64)
@@ -300,8 +303,9 @@ class _TAEStress:
         if len(tae_rows):
             states, mask = self.history.ordered()
             sizes = np.stack([s.length, s.width], 1)
-            free = np.full(len(tae_rows), np.nan)
-            enc = self.policy.plan(states, mask, sizes, tae_rows, free, np.zeros(len(tae_rows), dtype=np.int64))
+            ctx = self.policy.encode(states, mask, sizes, tae_rows)
+            self._reset_context = ctx  # the first replan happens at the same instant: reuse it
+            enc = self.policy.decode(ctx, np.full(len(tae_rows), np.nan), np.zeros(len(tae_rows), dtype=np.int64))
             u_enc = np.full(n, np.nan)
             u_enc[tae_rows] = enc["u"]
             self.v_desired[tae_rows] = enc["v_desired"]  # the driver's desired speed, kept for the episode
@@ -447,9 +451,11 @@ class _TAEStress:
         commanded = self.intention[rows]
         # free rows and changes still waiting for their gap decode as keep
         model_intention = np.where(((commanded > 0) & ~self.lane_change_active[rows]) | (commanded < 0), 0, commanded)
-        states, mask = self.history.ordered()
-        sizes = np.stack([s.length, s.width], 1)
-        out = self.policy.plan(states, mask, sizes, rows, self.u_fixed[rows], model_intention, self.v_desired[rows])
+        ctx, self._reset_context = self._reset_context, None
+        if ctx is None or not np.array_equal(ctx["targets"], rows):
+            states, mask = self.history.ordered()
+            ctx = self.policy.encode(states, mask, np.stack([s.length, s.width], 1), rows)
+        out = self.policy.decode(ctx, self.u_fixed[rows], model_intention, self.v_desired[rows])
         plan = out["plan"]
         finite = out["finite"]
         self.change_probs[rows] = out["window_intention_probs"]
@@ -638,6 +644,7 @@ class _TAEStress:
     def _check_collisions(self) -> None:
         s = self.state
         i, j = collisions.colliding_pairs(s.x, s.y, s.heading, s.length, s.width, s.active)
+        self._ego_touching = bool(len(i)) and bool(((i == 0) | (j == 0)).any())
         if not len(i):
             return
         lat = None
@@ -676,7 +683,12 @@ class _TAEStress:
     def _ego_metrics(self, dt: float) -> None:
         s = self.state
         m = self.metrics
-        d, _ = collisions.nearest_outline(0, s.x, s.y, s.heading, s.length, s.width, s.active)
+        if self._ego_touching:
+            d = 0.0
+        else:
+            d, _ = collisions.nearest_outline(
+                0, s.x, s.y, s.heading, s.length, s.width, s.active, disjoint=True, below=m.min_distance
+            )
         m.min_distance = min(m.min_distance, d)
         ttc = collisions.time_to_collision(0, s.x, s.y, s.vx, s.length, s.width, s.active)
         m.min_ttc = min(m.min_ttc, ttc)

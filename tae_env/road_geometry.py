@@ -59,6 +59,18 @@ class LaneTable:
         self.straight = np.array([np.ptp(h) < 1e-9 and np.ptp(y) < 1e-9 for h, y in zip(hs, ys, strict=True)])
         self.y0 = np.array([y[0] for y in ys])
         self.h0 = np.array([h[0] for h in hs])
+        # straight parallel lanes over the same x range, equally spaced in y by their width (highway-env's highway):
+        # lane lookup is then a rounding
+        order_ok = self.n_lanes > 0 and bool(np.all(np.diff(self.y0) > 0))
+        self.parallel_straight = bool(
+            order_ok
+            and self.straight.all()
+            and np.allclose(self.h0, 0.0)
+            and np.allclose(self.x_start, self.x_start[0])
+            and np.allclose(self.x_end, self.x_end[0])
+            and np.allclose(self.width, self.width[0])
+            and np.allclose(np.diff(self.y0), self.width[0])
+        )
 
     def centre(self, lane: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Centreline y (m) and heading (rad) of lanes ``lane`` [N] at ``x`` [N]."""
@@ -83,6 +95,13 @@ class LaneTable:
             on_road [N] (the point lies within a lane's width), the lane's centreline y [N] (m) and heading [N] (rad)
             at x.
         """
+        if self.parallel_straight:
+            k = np.clip(np.rint((y - self.y0[0]) / self.width[0]).astype(np.int64), 0, self.n_lanes - 1)
+            centre = self.y0[k]
+            inside = (x >= self.x_start[0]) & (x <= self.x_end[0])
+            lane = np.where(inside, k, -1)
+            on_road = inside & (np.abs(y - centre) <= 0.5 * self.width[0] + 1e-9)
+            return lane, y - centre, on_road, centre, np.where(inside, self.h0[k], 0.0)
         best = np.full(len(x), np.inf)
         lane = np.full(len(x), -1, dtype=np.int64)
         centre = y.astype(float).copy()

@@ -56,6 +56,8 @@ class TAEPolicy:
         self.lane_nodes = nodes
         self.lane_x = graph.nodes[:, 0]
         self.lane_feats = encode_lane_graph(model, nodes, rel)
+        with torch.inference_mode():
+            self.lane_kv = model.features.actor_map.project_keys(self.lane_feats)
         self.mu = float(model.cfg.agg_mu)
         self.sigma = float(model.cfg.agg_sigma)
         self.intention_prior = np.asarray(model.cfg.intention_prior, dtype=float)
@@ -70,31 +72,18 @@ class TAEPolicy:
         return w / w.sum(axis=1, keepdims=True)
 
     @torch.inference_mode()
-    def plan(
-        self,
-        states: np.ndarray,
-        mask: np.ndarray,
-        sizes: np.ndarray,
-        targets: np.ndarray,
-        u_fixed: np.ndarray,
-        intention: np.ndarray,
-        v_desired: np.ndarray | None = None,
-    ) -> dict[str, np.ndarray]:
-        """Encode and decode all ``targets`` in one pass.
+    def encode(self, states: np.ndarray, mask: np.ndarray, sizes: np.ndarray, targets: np.ndarray) -> dict:
+        """Context features and latents of ``targets`` (the encoder half of :meth:`plan`).
 
         Args:
             states: [V, 20, 5] world-frame x, y (m), vx, vy (m/s), heading (rad), oldest first; mask: [V, 20].
             sizes: [V, 2] length, width (m).
-            targets: [B] rows to plan.
-            u_fixed: [B] standard score of ln tau to decode with (NaN = TAE's encoded value).
-            intention: [B] int, 0 keep / 1 left / 2 right forced as one-hot, -1 = TAE's encoded probabilities.
-            v_desired: [B] desired speeds (m/s) to decode with (NaN or None = TAE's decoded value).
+            targets: [B] rows to encode.
 
         Returns:
-            ``plan`` [B, 30, 2] world positions every 0.1 s (m), ``u`` [B] encoded score of ln tau,
-            ``intention_probs`` [B, 3] (encoder), ``window_intention_probs`` [B, 3] (calibrated to the data's
-            class frequencies, see :meth:`calibrated_intentions`), ``finite`` [B] bool (the plan has no NaN or
-            inf), ``v_desired`` [B] the desired speeds decoded with (m/s).
+            A context for :meth:`decode`, with ``u`` [B] (encoded score of ln tau), ``intention_probs`` [B, 3]
+            (encoder) and ``window_intention_probs`` [B, 3] (calibrated to the data's class frequencies, see
+            :meth:`calibrated_intentions`) as numpy arrays.
         """
         st = torch.as_tensor(states, dtype=torch.float32)
         tgt = torch.as_tensor(targets, dtype=torch.long)
@@ -111,8 +100,37 @@ class TAEPolicy:
             None,
             tgt,
             lane_feats=self.lane_feats[sel_t],
+            lane_kv=(self.lane_kv[0][sel_t], self.lane_kv[1][sel_t]),
         )
         enc = m.encode_features(x, lead)
+        probs = enc["z_int"].numpy().astype(np.float64)
+        return {
+            "x": x,
+            "lead": lead,
+            "latents": enc,
+            "origin": states[targets, -1, :2].copy(),
+            "targets": np.asarray(targets).copy(),
+            "u": enc["u"][:, 0].numpy().astype(np.float64),
+            "intention_probs": probs,
+            "window_intention_probs": self.calibrated_intentions(probs),
+        }
+
+    @torch.inference_mode()
+    def decode(
+        self, ctx: dict, u_fixed: np.ndarray, intention: np.ndarray, v_desired: np.ndarray | None = None
+    ) -> dict[str, np.ndarray]:
+        """Plans from an :meth:`encode` context with the episode's behavior latents.
+
+        Args:
+            u_fixed: [B] standard score of ln tau to decode with (NaN = TAE's encoded value).
+            intention: [B] int, 0 keep / 1 left / 2 right forced as one-hot, -1 = TAE's encoded probabilities.
+            v_desired: [B] desired speeds (m/s) to decode with (NaN or None = TAE's decoded value).
+
+        Returns:
+            The context's numpy entries plus ``plan`` [B, 30, 2] world positions every 0.1 s (m), ``finite`` [B]
+            bool (the plan has no NaN or inf) and ``v_desired`` [B] the desired speeds decoded with (m/s).
+        """
+        enc = ctx["latents"]
         u_enc = enc["u"][:, 0]
         uf = torch.as_tensor(u_fixed, dtype=torch.float32)
         u = torch.where(torch.isnan(uf), u_enc, uf).unsqueeze(-1)
@@ -121,15 +139,27 @@ class TAEPolicy:
         z_int = torch.where((forced >= 0).unsqueeze(-1), onehot, enc["z_int"])
         latents = {"z_int": z_int, "u": u, "z_gauss": enc["z_gauss"]}
         given = None if v_desired is None else torch.as_tensor(v_desired, dtype=torch.float32)
-        rel, vd = m.decode_with_speed(latents, x, lead, given)
-        plan = rel.numpy().astype(np.float64) + states[targets, -1, None, :2]
-        finite = np.isfinite(plan).all(axis=(1, 2)) & np.isfinite(u_enc.numpy())
-        probs = enc["z_int"].numpy().astype(np.float64)
+        rel, vd = self.model.decode_with_speed(latents, ctx["x"], ctx["lead"], given)
+        plan = rel.numpy().astype(np.float64) + ctx["origin"][:, None, :]
+        finite = np.isfinite(plan).all(axis=(1, 2)) & np.isfinite(ctx["u"])
         return {
             "plan": plan,
-            "window_intention_probs": self.calibrated_intentions(probs),
-            "u": u_enc.numpy().astype(np.float64),
-            "intention_probs": probs,
+            "u": ctx["u"],
+            "intention_probs": ctx["intention_probs"],
+            "window_intention_probs": ctx["window_intention_probs"],
             "finite": finite,
             "v_desired": vd.numpy().astype(np.float64),
         }
+
+    def plan(
+        self,
+        states: np.ndarray,
+        mask: np.ndarray,
+        sizes: np.ndarray,
+        targets: np.ndarray,
+        u_fixed: np.ndarray,
+        intention: np.ndarray,
+        v_desired: np.ndarray | None = None,
+    ) -> dict[str, np.ndarray]:
+        """:meth:`encode` then :meth:`decode`: one batched pass for all ``targets`` (see both for the arrays)."""
+        return self.decode(self.encode(states, mask, sizes, targets), u_fixed, intention, v_desired)

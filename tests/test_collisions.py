@@ -72,3 +72,17 @@ def test_lane_table_locates_vehicles_on_straight_lanes():
     assert on_road.tolist() == [True, True, False, False]
     assert centre[:2] == pytest.approx([0.0, 8.0]) and heading[:2] == pytest.approx([0.0, 0.0])
     assert table.chains() == [[0], [1], [2]]
+
+
+def test_closed_form_lane_lookup_matches_the_general_one():
+    table = LaneTable(RoadNetwork.straight_road_network(4, length=300))
+    assert table.parallel_straight
+    rng = np.random.default_rng(0)
+    x, y = rng.uniform(-20, 320, 500), rng.uniform(-4, 16, 500)
+    fast = table.locate(x, y)
+    table.parallel_straight = False
+    general = table.locate(x, y)
+    covered = general[0] >= 0
+    for a, b in zip(fast, general, strict=True):
+        np.testing.assert_allclose(np.asarray(a)[covered], np.asarray(b)[covered])
+    assert (fast[0][~covered] == -1).all() and not fast[2][~covered].any()

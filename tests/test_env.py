@@ -192,7 +192,7 @@ def test_headway_knob_acts_in_closed_loop():
 def test_non_finite_plans_fall_back_to_idm_and_never_reach_observations(monkeypatch):
     env = make("TAE-Stress-v0")
     env.reset(seed=0)
-    original = env.policy.plan
+    original = env.policy.decode
 
     def broken(*args, **kwargs):
         out = original(*args, **kwargs)
@@ -200,7 +200,7 @@ def test_non_finite_plans_fall_back_to_idm_and_never_reach_observations(monkeypa
         out["finite"] = np.isfinite(out["plan"]).all(axis=(1, 2))
         return out
 
-    monkeypatch.setattr(env.policy, "plan", broken)
+    monkeypatch.setattr(env.policy, "decode", broken)
     for _ in range(3):
         obs, *_ = env.step(1)
         assert np.isfinite(obs).all()

@@ -143,3 +143,15 @@ def test_public_api_knobs(tiny_dataset, tmp_path):
     assert left.shape == (16, 30, 2)
     with pytest.raises(ValueError, match="intention must be one of"):
         tae.generate(batch, intention="up")
+
+
+def test_projected_attention_equals_attention():
+    """Projecting shared keys once (the closed-loop path) gives the same attention as projecting per pair."""
+    from generators.tae import Attention
+
+    torch.manual_seed(0)
+    att = Attention(16, 12, 16)
+    q, keys, rel = torch.randn(5, 16), torch.randn(5, 7, 12), torch.randn(5, 7, 2) * 20
+    mask = torch.rand(5, 7) > 0.3
+    k_part, v_part = att.project_keys(keys)
+    torch.testing.assert_close(att.forward_projected(q, k_part, v_part, rel, mask), att(q, keys, rel, mask))
