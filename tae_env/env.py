@@ -442,6 +442,7 @@ class _TAEStress:
         s.plan_ok[:] = False
         self.plan_fallback[:] = 0
         self.plan_time = self.time_s
+        self.profile_rows = np.zeros(0, dtype=np.int64)
         if not len(rows):
             return
         self._lane_change_process(rows)
@@ -476,6 +477,8 @@ class _TAEStress:
         s.plan[good, 0, 1] = s.y[good]
         s.plan[good, 1:] = plan[ok]
         s.plan_ok[good] = True
+        self.profile_rows = good
+        self.profiles = traffic.plan_profiles(s.plan[good], s.heading[good])
         tail = (plan[ok, -1] - plan[ok, -2]) / traffic.PLAN_DT_S
         s.target_speed[good] = np.clip(np.hypot(tail[:, 0], tail[:, 1]), 1.0, traffic.MAX_SPEED_MPS)
 
@@ -577,7 +580,10 @@ class _TAEStress:
         reason = self.plan_fallback.copy()
         if len(tracked):
             t = (self.frame - round(self.plan_time * self.config["simulation_frequency"])) * dt
-            s.accel[tracked], s.steering[tracked] = traffic.track_plans(s, tracked, t, dt)
+            if not np.array_equal(tracked, self.profile_rows):  # rows left since the replan (exits)
+                pick = np.searchsorted(self.profile_rows, tracked)
+                self.profile_rows, self.profiles = tracked, {k: v[pick] for k, v in self.profiles.items()}
+            s.accel[tracked], s.steering[tracked] = traffic.track_plans(s, tracked, t, self.profiles)
             need = traffic.required_deceleration(s, lead, gap)[tracked]
             brake = need > EMERGENCY_DECEL_MPS2
             if brake.any():

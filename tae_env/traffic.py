@@ -160,36 +160,45 @@ def lateral_yaw_rate(
     return speed * curvature + K_HEADING * heading_error + (LATERAL_OMEGA**2 / v) * lateral_error
 
 
-def track_plans(s: TrafficState, rows: np.ndarray, t_since_plan: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+def plan_profiles(plan: np.ndarray, heading_now: np.ndarray) -> dict[str, np.ndarray]:
+    """Reference profiles of plans [R, 31, 2] (world positions every 0.1 s from now), computed once per replan.
+
+    Returns per segment k (from point k to k+1), each [R, 30]: ``speed`` (m/s), ``heading`` (rad; the present
+    heading where the plan stands still), ``curvature`` (1/m, heading change to the next segment per metre) and
+    ``accel`` (m/s^2, speed change to the next segment; 0 on the last).
+    """
+    seg = np.diff(plan, axis=1) / PLAN_DT_S  # [R, 30, 2]
+    speed = np.hypot(seg[..., 0], seg[..., 1])
+    heading = np.where(speed > 0.5, np.arctan2(seg[..., 1], seg[..., 0]), heading_now[:, None])
+    nxt = np.concatenate([heading[:, 1:], heading[:, -1:]], axis=1)
+    speed_next = np.concatenate([speed[:, 1:], speed[:, -1:]], axis=1)
+    moving = (speed > 0.5) & (speed_next > 0.5)
+    curvature = np.where(moving, wrap_angle(nxt - heading) / np.maximum(speed * PLAN_DT_S, 1e-3), 0.0)
+    return {"speed": speed, "heading": heading, "curvature": curvature, "accel": (speed_next - speed) / PLAN_DT_S}
+
+
+def track_plans(
+    s: TrafficState, rows: np.ndarray, t_since_plan: float, profiles: dict[str, np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
     """Acceleration and steering of ``rows`` following their plans (``s.plan``) at ``t_since_plan`` seconds.
 
-    Feedforward: the plan's speed change and curvature at the reference point; feedback: speed and position error
-    along the track, heading error and lateral error. Returns accel [R] (m/s^2) and steering [R] (rad).
+    Feedforward: the plan's speed change and curvature at the reference point (``profiles`` of these rows from
+    :func:`plan_profiles`); feedback: speed and position error along the track, heading error and lateral error.
+    Returns accel [R] (m/s^2) and steering [R] (rad).
     """
     plan = s.plan[rows]  # [R, 31, 2]
     n_seg = plan.shape[1] - 1
     tau = min(t_since_plan / PLAN_DT_S, n_seg - 1e-6)
     k = int(np.floor(tau))
     frac = tau - k
-    k_next = min(k + 1, n_seg - 1)
-    seg = (plan[:, k + 1] - plan[:, k]) / PLAN_DT_S  # [R, 2] velocity of the current plan segment
-    seg_next = (plan[:, k_next + 1] - plan[:, k_next]) / PLAN_DT_S
     ref = plan[:, k] + frac * (plan[:, k + 1] - plan[:, k])
-    v_ref = np.hypot(seg[:, 0], seg[:, 1])
-    v_next = np.hypot(seg_next[:, 0], seg_next[:, 1])
-    a_ff = (v_next - v_ref) / PLAN_DT_S if k_next != k else np.zeros(len(rows))
-    h_ref = np.arctan2(seg[:, 1], seg[:, 0])
-    h_next = np.arctan2(seg_next[:, 1], seg_next[:, 0])
-    moving = v_ref > 0.5
-    h_ref = np.where(moving, h_ref, s.heading[rows])
-    curvature = np.where(moving & (v_next > 0.5), wrap_angle(h_next - h_ref) / np.maximum(v_ref * PLAN_DT_S, 1e-3), 0.0)
+    v_ref = profiles["speed"][:, k]
+    h_ref = profiles["heading"][:, k]
     c, sn = np.cos(s.heading[rows]), np.sin(s.heading[rows])
     ex, ey = ref[:, 0] - s.x[rows], ref[:, 1] - s.y[rows]
-    e_long = ex * c + ey * sn
-    e_lat = -ex * sn + ey * c
     speed = s.speed[rows]
-    accel = a_ff + K_SPEED * (v_ref - speed) + K_POSITION * e_long
-    yaw = lateral_yaw_rate(speed, wrap_angle(h_ref - s.heading[rows]), e_lat, curvature)
+    accel = profiles["accel"][:, k] + K_SPEED * (v_ref - speed) + K_POSITION * (ex * c + ey * sn)
+    yaw = lateral_yaw_rate(speed, wrap_angle(h_ref - s.heading[rows]), -ex * sn + ey * c, profiles["curvature"][:, k])
     return accel, steering_for_yaw_rate(yaw, speed, s.length[rows])
 
 
