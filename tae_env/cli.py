@@ -190,6 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tae-stress",
         description="Stress-test driving planners and RL ego policies in highway-env traffic driven by TAE. "
+        "In Python: `import tae_env; gym.make('TAE-Stress-v0')`. Try one episode with `tae-stress demo`. "
         "Datasets for TAE: `tae-stress data synth` (synthetic highway-env population calibrated on NGSIM) and "
         "`tae-stress data import` (NGSIM, highD, car-following pairs).",
     )

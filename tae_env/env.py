@@ -270,6 +270,9 @@ class _TAEStress:
                     f"config['ego_vehicle_type'] = {cfg['ego_vehicle_type']!r} is not a highway-env vehicle class "
                     f"path ({exc}); e.g. 'highway_env.vehicle.behavior.IDMVehicle'"
                 ) from exc
+        from highway_env.vehicle.graphics import VehicleGraphics
+
+        ego.color = VehicleGraphics.EGO_COLOR  # also for IDM egos, which highway-env would draw like IDM traffic
         self.controlled_vehicles = [ego]
         self.bg_objects = [ArrayVehicle(self.road, s, r, lt.index) for r in range(1, len(rows))]
         self.road.vehicles = [ego, *self.bg_objects]
