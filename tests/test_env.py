@@ -233,3 +233,25 @@ def test_rgb_array_render_shows_the_road():
     frame = env.render()
     assert frame.ndim == 3 and frame.shape[2] == 3
     assert frame.std() > 5.0  # not a blank frame
+
+
+def test_continuous_action_ego_passes_check_env():
+    env = make("TAE-Stress-v0", action={"type": "ContinuousAction"})
+    assert isinstance(env.action_space, gym.spaces.Box) and env.action_space.is_bounded()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env)
+    env.reset(seed=0)
+    obs, *_ = env.step(np.array([0.5, 0.0], dtype=np.float32))
+    assert env.observation_space.contains(obs)
+
+
+def test_idm_ego_drives_itself_and_ignores_actions():
+    a = make("TAE-Stress-v0", ego_vehicle_type="highway_env.vehicle.behavior.IDMVehicle")
+    b = make("TAE-Stress-v0", ego_vehicle_type="highway_env.vehicle.behavior.IDMVehicle")
+    a.reset(seed=0)
+    b.reset(seed=0)
+    for action in (0, 2, 3):
+        assert np.array_equal(a.step(action)[0], b.step(4)[0])
+    with pytest.raises(ValueError, match="ego_vehicle_type"):
+        make("TAE-Stress-v0", ego_vehicle_type="highway_env.vehicle.NoSuchVehicle")
