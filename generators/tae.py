@@ -563,6 +563,7 @@ def scene_context(
     lane_radius_m: float = 60.0,
     lane_feats: torch.Tensor | None = None,
     lane_kv: tuple[torch.Tensor, torch.Tensor] | None = None,
+    lane_select: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Context features of many agents of ONE scene in a single batched pass (the closed-loop path).
 
@@ -577,6 +578,8 @@ def scene_context(
         targets: [B] long, the vehicles to encode.
         lane_feats: [L, D] output of :func:`encode_lane_graph` for these lane nodes, if already computed.
         lane_kv: the actor-map attention's ``project_keys(lane_feats)`` for these nodes, if already computed.
+        lane_select: each target's lane nodes, if already chosen: indices [B, M] and validity [B, M] (the nodes
+            within ``lane_radius_m``, at most ``max_lane_nodes``; their order does not matter to the attention).
 
     Returns:
         x [B, D] and the leader state of each target (see :func:`leader_state`).
@@ -595,11 +598,14 @@ def scene_context(
     nd, nidx = torch.topk(d, k, dim=1, largest=False)
     nbr_ok = torch.isfinite(nd)
     nbr_rel = states[nidx, -1] - torch.cat([tpos, torch.zeros(len(targets), 3)], dim=1).unsqueeze(1)  # [B, K, 5]
-    dl = torch.cdist(tpos, lane_nodes[:, :2])
-    dl = dl.masked_fill(dl > lane_radius_m, float("inf"))
-    m = min(max_lane_nodes, lane_nodes.shape[0])
-    ld, lidx = torch.topk(dl, m, dim=1, largest=False)
-    lane_ok = torch.isfinite(ld)
+    if lane_select is not None:
+        lidx, lane_ok = lane_select
+    else:
+        dl = torch.cdist(tpos, lane_nodes[:, :2])
+        dl = dl.masked_fill(dl > lane_radius_m, float("inf"))
+        m = min(max_lane_nodes, lane_nodes.shape[0])
+        ld, lidx = torch.topk(dl, m, dim=1, largest=False)
+        lane_ok = torch.isfinite(ld)
     lead = leader_state(
         {
             "nbr_hist": nbr_rel.unsqueeze(2),

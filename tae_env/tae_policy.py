@@ -17,6 +17,8 @@ from generators.tae import TAE, encode_lane_graph, scene_context
 
 #: Lane-graph nodes farther than this beyond the targets' x range are left out of a replan (m).
 LANE_CROP_M = 70.0
+#: Lane nodes each target attends to: within this radius (m), at most this many (as the training windows).
+LANE_RADIUS_M, MAX_LANE_NODES = 60.0, 64
 
 _MODELS: dict[str, tuple[TAE, dict]] = {}
 
@@ -53,14 +55,34 @@ class TAEPolicy:
         graph, _ = from_highway_network(network)
         nodes = torch.as_tensor(graph.nodes, dtype=torch.float32)
         rel = torch.as_tensor(graph.node_rel, dtype=torch.long)
-        self.lane_nodes = nodes
-        self.lane_x = graph.nodes[:, 0]
-        self.lane_feats = encode_lane_graph(model, nodes, rel)
+        feats = encode_lane_graph(model, nodes, rel)
+        # nodes sorted by x: a replan's crop is a slice and each target's window a searchsorted range
+        order = torch.as_tensor(np.argsort(graph.nodes[:, 0], kind="stable"))
+        self.lane_nodes = nodes[order].contiguous()
+        self.lane_x = graph.nodes[order.numpy(), 0]
+        self.lane_xy = graph.nodes[order.numpy(), :2]
+        self.lane_feats = feats[order].contiguous()
         with torch.inference_mode():
-            self.lane_kv = model.features.actor_map.project_keys(self.lane_feats)
+            self.lane_kv = tuple(t.contiguous() for t in model.features.actor_map.project_keys(self.lane_feats))
         self.mu = float(model.cfg.agg_mu)
         self.sigma = float(model.cfg.agg_sigma)
         self.intention_prior = np.asarray(model.cfg.intention_prior, dtype=float)
+
+    def _lane_windows(self, pos: np.ndarray, lo: int, hi: int) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Each target's lane nodes within ``LANE_RADIUS_M`` as (indices into the crop [lo, hi), validity), both
+        [B, MAX_LANE_NODES], from an x window on the sorted nodes; None when a window holds more nodes than the
+        model takes (the caller then picks the nearest by distance)."""
+        xs = self.lane_x[lo:hi]
+        start = np.searchsorted(xs, pos[:, 0] - LANE_RADIUS_M, side="left")
+        stop = np.searchsorted(xs, pos[:, 0] + LANE_RADIUS_M, side="right")
+        if (stop - start).max(initial=0) > MAX_LANE_NODES:
+            return None
+        idx = start[:, None] + np.arange(MAX_LANE_NODES)[None, :]
+        inside = idx < stop[:, None]
+        idx = np.minimum(idx, max(hi - lo - 1, 0))
+        d = np.hypot(*(self.lane_xy[lo + idx] - pos[:, None, :]).transpose(2, 0, 1))
+        ok = inside & (d <= LANE_RADIUS_M)
+        return torch.as_tensor(idx, dtype=torch.long), torch.as_tensor(ok)
 
     def calibrated_intentions(self, probs: np.ndarray) -> np.ndarray:
         """[B, 3] intention probabilities of a 5 s window from the encoder's [B, 3].
@@ -88,19 +110,20 @@ class TAEPolicy:
         st = torch.as_tensor(states, dtype=torch.float32)
         tgt = torch.as_tensor(targets, dtype=torch.long)
         tx = states[targets, -1, 0]
-        sel = np.flatnonzero((self.lane_x >= tx.min() - LANE_CROP_M) & (self.lane_x <= tx.max() + LANE_CROP_M))
-        sel_t = torch.as_tensor(sel, dtype=torch.long)
+        lo = int(np.searchsorted(self.lane_x, tx.min() - LANE_CROP_M, side="left"))
+        hi = int(np.searchsorted(self.lane_x, tx.max() + LANE_CROP_M, side="right"))
         m = self.model
         x, lead = scene_context(
             m,
             st,
             torch.as_tensor(mask),
             torch.as_tensor(sizes, dtype=torch.float32),
-            self.lane_nodes[sel_t],
+            self.lane_nodes[lo:hi],
             None,
             tgt,
-            lane_feats=self.lane_feats[sel_t],
-            lane_kv=(self.lane_kv[0][sel_t], self.lane_kv[1][sel_t]),
+            lane_feats=self.lane_feats[lo:hi],
+            lane_kv=(self.lane_kv[0][lo:hi], self.lane_kv[1][lo:hi]),
+            lane_select=self._lane_windows(states[targets, -1, :2], lo, hi),
         )
         enc = m.encode_features(x, lead)
         probs = enc["z_int"].numpy().astype(np.float64)
