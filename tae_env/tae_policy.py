@@ -7,6 +7,7 @@ behavior program; the remaining latents are TAE's most likely values for the cur
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,8 @@ from generators.tae import TAE, encode_lane_graph, scene_context
 LANE_CROP_M = 70.0
 #: Lane nodes each target attends to: within this radius (m), at most this many (as the training windows).
 LANE_RADIUS_M, MAX_LANE_NODES = 60.0, 64
+#: Traced encoders: targets and the lane crop are padded to multiples of these, and at most MAX_TRACES are kept.
+TARGET_BUCKET, LANE_BUCKET, MAX_TRACES = 8, 128, 32
 
 _MODELS: dict[str, tuple[TAE, dict]] = {}
 
@@ -42,6 +45,31 @@ def load_model(checkpoint: str | Path | None) -> tuple[TAE, dict]:
     return _MODELS[key]
 
 
+class _Encoder(torch.nn.Module):
+    """Scene context and latents as a module of tensors only (so that it can be traced)."""
+
+    def __init__(self, model: TAE) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, states, mask, sizes, lane_nodes, targets, lane_feats, k_part, v_part, lane_idx, lane_ok):
+        select = None if lane_idx is None else (lane_idx, lane_ok)
+        x, lead = scene_context(
+            self.model,
+            states,
+            mask,
+            sizes,
+            lane_nodes,
+            None,
+            targets,
+            lane_feats=lane_feats,
+            lane_kv=(k_part, v_part),
+            lane_select=select,
+        )
+        z = self.model.encode_features(x, lead)
+        return x, lead["gap"], lead["speed"], lead["has"], lead["v0"], z["int_logits"], z["z_int"], z["u"], z["z_gauss"]
+
+
 class TAEPolicy:
     """Batched TAE planner for one road.
 
@@ -50,8 +78,11 @@ class TAEPolicy:
         network: the highway-env road network the vehicles drive on; its lane graph is encoded once.
     """
 
-    def __init__(self, model: TAE, network) -> None:
+    def __init__(self, model: TAE, network, traced: bool = True) -> None:
         self.model = model
+        self.traced = traced
+        self._traces: dict[tuple, torch.jit.ScriptModule] = {}
+        self._encoder = _Encoder(model).eval()
         graph, _ = from_highway_network(network)
         nodes = torch.as_tensor(graph.nodes, dtype=torch.float32)
         rel = torch.as_tensor(graph.node_rel, dtype=torch.long)
@@ -67,6 +98,23 @@ class TAEPolicy:
         self.mu = float(model.cfg.agg_mu)
         self.sigma = float(model.cfg.agg_sigma)
         self.intention_prior = np.asarray(model.cfg.intention_prior, dtype=float)
+
+    def _traced_encoder(self, args: tuple, select: tuple) -> tuple:
+        """The encoder traced with TorchScript for these shapes (traced once per shape, then reused)."""
+        key = (tuple(args[0].shape), len(args[4]), len(args[3]))
+        fn = self._traces.get(key)
+        if fn is None:
+            try:
+                with torch.no_grad(), warnings.catch_warnings():
+                    warnings.simplefilter("ignore")  # shape-dependent Python values are fixed per key
+                    fn = torch.jit.freeze(torch.jit.trace(self._encoder, (*args, *select), check_trace=False))
+            except (RuntimeError, torch.jit.Error):  # pragma: no cover - tracing unsupported: stay eager
+                self.traced = False
+                return self._encoder(*args, *select)
+            if len(self._traces) >= MAX_TRACES:
+                self._traces.pop(next(iter(self._traces)))
+            self._traces[key] = fn
+        return fn(*args, *select)
 
     def _lane_windows(self, pos: np.ndarray, lo: int, hi: int) -> tuple[torch.Tensor, torch.Tensor] | None:
         """Each target's lane nodes within ``LANE_RADIUS_M`` as (indices into the crop [lo, hi), validity), both
@@ -107,25 +155,39 @@ class TAEPolicy:
             (encoder) and ``window_intention_probs`` [B, 3] (calibrated to the data's class frequencies, see
             :meth:`calibrated_intentions`) as numpy arrays.
         """
-        st = torch.as_tensor(states, dtype=torch.float32)
-        tgt = torch.as_tensor(targets, dtype=torch.long)
+        targets = np.asarray(targets)
+        b = len(targets)
         tx = states[targets, -1, 0]
         lo = int(np.searchsorted(self.lane_x, tx.min() - LANE_CROP_M, side="left"))
         hi = int(np.searchsorted(self.lane_x, tx.max() + LANE_CROP_M, side="right"))
-        m = self.model
-        x, lead = scene_context(
-            m,
-            st,
+        if self.traced:
+            # pad targets and the lane crop to buckets, so that a few traces serve all replans
+            b_pad = -(-b // TARGET_BUCKET) * TARGET_BUCKET
+            targets_in = np.concatenate([targets, np.full(b_pad - b, targets[-1])])
+            size = min(-(-(hi - lo) // LANE_BUCKET) * LANE_BUCKET, len(self.lane_x))
+            lo = min(lo, len(self.lane_x) - size)
+            hi = lo + size
+        else:
+            targets_in = targets
+        select = self._lane_windows(states[targets_in, -1, :2], lo, hi)
+        args = (
+            torch.as_tensor(states, dtype=torch.float32),
             torch.as_tensor(mask),
             torch.as_tensor(sizes, dtype=torch.float32),
             self.lane_nodes[lo:hi],
-            None,
-            tgt,
-            lane_feats=self.lane_feats[lo:hi],
-            lane_kv=(self.lane_kv[0][lo:hi], self.lane_kv[1][lo:hi]),
-            lane_select=self._lane_windows(states[targets, -1, :2], lo, hi),
+            torch.as_tensor(targets_in, dtype=torch.long),
+            self.lane_feats[lo:hi],
+            self.lane_kv[0][lo:hi],
+            self.lane_kv[1][lo:hi],
         )
-        enc = m.encode_features(x, lead)
+        if select is not None and self.traced:
+            out = self._traced_encoder(args, select)
+        else:
+            out = self._encoder(*args, *(select or (None, None)))
+        x, lead_gap, lead_speed, lead_has, lead_v0, int_logits, z_int, u, z_gauss = (t[:b] for t in out)
+        m = self.model
+        lead = {"gap": lead_gap, "speed": lead_speed, "has": lead_has, "v0": lead_v0}
+        enc = {"int_logits": int_logits, "z_int": z_int, "u": u, "tau": m.headway_from_score(u), "z_gauss": z_gauss}
         probs = enc["z_int"].numpy().astype(np.float64)
         return {
             "x": x,

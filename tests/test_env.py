@@ -255,3 +255,23 @@ def test_idm_ego_drives_itself_and_ignores_actions():
         assert np.array_equal(a.step(action)[0], b.step(4)[0])
     with pytest.raises(ValueError, match="ego_vehicle_type"):
         make("TAE-Stress-v0", ego_vehicle_type="highway_env.vehicle.NoSuchVehicle")
+
+
+def test_traced_encoder_matches_eager():
+    env = make("TAE-Stress-v0", vehicles_count=20)
+    env.reset(seed=0)
+    env.step(1)
+    s, policy = env.state, env.policy
+    states, mask = env.history.ordered()
+    rows = np.flatnonzero(s.kind == TAE)
+    sizes = np.stack([s.length, s.width], 1)
+    policy.traced = True
+    traced = policy.encode(states, mask, sizes, rows)
+    policy.traced = False
+    try:
+        eager = policy.encode(states, mask, sizes, rows)
+    finally:
+        policy.traced = True
+    np.testing.assert_allclose(traced["x"].numpy(), eager["x"].numpy(), atol=1e-5)
+    np.testing.assert_allclose(traced["u"], eager["u"], atol=1e-5)
+    np.testing.assert_allclose(traced["intention_probs"], eager["intention_probs"], atol=1e-5)
