@@ -35,6 +35,10 @@ def overlap_sat(ca: np.ndarray, cb: np.ndarray, ha: np.ndarray, hb: np.ndarray) 
     return ~separated.any(axis=1)
 
 
+#: Resolution (m) of a running minimum kept with ``nearest_outline(..., below=...)``.
+BELOW_TOLERANCE_M = 0.01
+
+
 def _half_extents(heading: np.ndarray, length: np.ndarray, width: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Half sizes (m) along x and y of each outline's axis-aligned bounding box."""
     c, sn = np.abs(np.cos(heading)), np.abs(np.sin(heading))
@@ -107,8 +111,8 @@ def nearest_outline(
     Exact for the minimum: outlines are compared only for vehicles whose bounding-circle lower bound is below the
     smallest centre distance, which is an upper bound of the answer. ``disjoint=True`` states that no outline
     overlaps ``row``'s (known from :func:`colliding_pairs`) and skips the overlap test. With ``below``, only a
-    distance under it is of interest: if no bounding-circle lower bound is under it, the smallest lower bound is
-    returned with partner -1 (the caller keeps a running minimum under ``below``).
+    distance under it (by more than ``BELOW_TOLERANCE_M``) is of interest: if no bounding-box lower bound is under
+    it, that lower bound is returned with partner -1 (the caller keeps a running minimum under ``below``).
 
     Returns:
         (distance, partner row); (inf, -1) when no other vehicle is active.
@@ -117,11 +121,15 @@ def nearest_outline(
     others = others[others != row]
     if len(others) == 0:
         return float("inf"), -1
-    centre = np.hypot(x[others] - x[row], y[others] - y[row])
+    dx, dy = np.abs(x[others] - x[row]), np.abs(y[others] - y[row])
+    hx, hy = _half_extents(heading, length, width)
+    # distance between axis-aligned bounding boxes: a lower bound of the outline distance
+    box = np.hypot(np.maximum(dx - hx[others] - hx[row], 0.0), np.maximum(dy - hy[others] - hy[row], 0.0))
+    if box.min() >= below - BELOW_TOLERANCE_M:
+        return float(box.min()), -1
+    centre = np.hypot(dx, dy)
     radius = 0.5 * np.hypot(length, width)
-    lower = centre - radius[others] - radius[row]  # bounding circles
-    if lower.min() >= below:
-        return float(lower.min()), -1
+    lower = np.maximum(centre - radius[others] - radius[row], box)
     upper = centre - 0.5 * (np.minimum(length[others], width[others]) + min(length[row], width[row]))  # inscribed
     cand = others[lower <= max(upper.min(), 0.0)]
     me = corners(
