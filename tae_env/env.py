@@ -471,7 +471,11 @@ class _TAEStress:
             plan[change, :, 1] = self._lane_change_lateral(rows[change], plan[change, :, 1])
         end_ok = np.ones(len(rows), dtype=bool)
         if finite.any():
-            end_ok[finite] = self.lanes.lane_exists(plan[finite, -1, 0], plan[finite, -1, 1])
+            # the last plan point before the end of the road must lie on a lane
+            fp = plan[finite]
+            last = np.maximum((fp[:, :, 0] <= self.lanes.road_end_x - 1.0).sum(axis=1) - 1, 0)
+            end = fp[np.arange(len(fp)), last]
+            end_ok[finite] = self.lanes.lane_exists(end[:, 0], end[:, 1])
         ok = finite & end_ok
         self.plan_fallback[rows[~finite]] = FALLBACK_REASONS.index("non_finite_plan")
         self.plan_fallback[rows[finite & ~end_ok]] = FALLBACK_REASONS.index("plan_leaves_road")

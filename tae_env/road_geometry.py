@@ -56,6 +56,16 @@ class LaneTable:
             self.left[k] = number.get((_from, _to, i - 1), -1)
             self.right[k] = number.get((_from, _to, i + 1), -1)
         self.road_end_x = float(self.x_end.max())
+        # each lane continued through its successors, so that a centreline ahead follows the road
+        self.ahead_x, self.ahead_y, self.ahead_h = [], [], []
+        for k in range(self.n_lanes):
+            chain, j = [k], int(self.successor[k])
+            while j >= 0 and j not in chain:
+                chain.append(j)
+                j = int(self.successor[j])
+            self.ahead_x.append(np.concatenate([xs[c] for c in chain]))
+            self.ahead_y.append(np.concatenate([ys[c] for c in chain]))
+            self.ahead_h.append(np.concatenate([hs[c] for c in chain]))
         self.straight = np.array([np.ptp(h) < 1e-9 and np.ptp(y) < 1e-9 for h, y in zip(hs, ys, strict=True)])
         self.y0 = np.array([y[0] for y in ys])
         self.h0 = np.array([h[0] for h in hs])
@@ -73,15 +83,16 @@ class LaneTable:
         )
 
     def centre(self, lane: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Centreline y (m) and heading (rad) of lanes ``lane`` [N] at ``x`` [N]."""
-        y = self.y0[lane].copy()
-        h = self.h0[lane].copy()
-        curved = ~self.straight[lane]
-        if curved.any():
-            for k in np.unique(lane[curved]):
-                sel = lane == k
-                y[sel] = np.interp(x[sel], self.x[k], self.y[k])
-                h[sel] = np.interp(x[sel], self.x[k], self.heading[k])
+        """Centreline y (m) and heading (rad) at ``x`` [N] of lanes ``lane`` [N] continued through their
+        successors (beyond the last one, the centreline is extended at its end value)."""
+        if self.parallel_straight:
+            return self.y0[lane].copy(), self.h0[lane].copy()
+        y = np.empty(len(x))
+        h = np.empty(len(x))
+        for k in np.unique(lane):
+            sel = lane == k
+            y[sel] = np.interp(x[sel], self.ahead_x[k], self.ahead_y[k])
+            h[sel] = np.interp(x[sel], self.ahead_x[k], self.ahead_h[k])
         return y, h
 
     def locate(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, ...]:
