@@ -255,6 +255,7 @@ class _TAEStress:
         self.lane_centre_y, self.lane_heading = centre, lane_heading
         self.lead, self.lead_gap = traffic.leaders(s)
         self.plan_fallback = np.zeros(n, dtype=np.int64)
+        self.idm_target_y = np.full(n, np.nan)  # lane-centre y an IDM vehicle is changing to (NaN = none)
         self.last_lane_change = np.full(n, -np.inf)
         self.history = HistoryBuffer(n)
         self.history.backfill(s)
@@ -437,9 +438,31 @@ class _TAEStress:
         return out
 
     # --- simulation -------------------------------------------------------------------------------------------
+    def _idm_lane_changes(self) -> None:
+        """MOBIL lane changes of the IDM vehicles, decided at every replan (as highway-env's IDM vehicles do)."""
+        s = self.state
+        done = ~np.isnan(self.idm_target_y) & (np.abs(s.y - np.nan_to_num(self.idm_target_y)) < 0.3)
+        self.idm_target_y[done] = np.nan
+        rows = np.flatnonzero((s.kind == IDM) & s.active & ~s.crashed & np.isnan(self.idm_target_y) & (s.lane >= 0))
+        if not len(rows):
+            return
+        own = traffic.idm_acceleration(s, self.lead, self.lead_gap)[rows]
+        width = self.lanes.width[s.lane[rows]]
+        best = np.full(len(rows), -np.inf)
+        target = np.full(len(rows), np.nan)
+        for side in (-1.0, 1.0):
+            y = self.lane_centre_y[rows] + side * width
+            y = np.where(self.lanes.lane_exists(s.x[rows], y), y, np.nan)
+            gain = traffic.mobil_targets(s, rows, y, own)
+            better = gain > np.maximum(best, traffic.MOBIL_THRESHOLD)
+            best = np.where(better, gain, best)
+            target = np.where(better, y, target)
+        self.idm_target_y[rows] = target
+
     def _replan(self) -> None:
         """One batched TAE pass for every TAE vehicle; non-finite or off-road plans fall back to IDM."""
         s = self.state
+        self._idm_lane_changes()
         self._update_intentions()
         rows = np.flatnonzero((s.kind == TAE) & s.active & ~s.crashed)
         s.plan_ok[:] = False
@@ -600,7 +623,7 @@ class _TAEStress:
         idm = bg[~((s.kind[bg] == TAE) & s.plan_ok[bg])]
         if len(idm):
             s.accel[idm] = traffic.idm_acceleration(s, lead, gap)[idm]
-            s.steering[idm] = traffic.lane_keeping_steering(s, idm, self.lane_heading[idm])
+            s.steering[idm] = traffic.lane_keeping_steering(s, idm, self.lane_heading[idm], self.idm_target_y[idm])
         traffic.bicycle_step(s, bg, dt)
         bg_tae = bg[(s.kind[bg] == TAE) & ~s.crashed[bg]]  # crashed vehicles are out of play, not counted
         self.metrics.tae_designated_steps += len(bg_tae)

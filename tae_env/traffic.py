@@ -202,12 +202,53 @@ def track_plans(
     return accel, steering_for_yaw_rate(yaw, speed, s.length[rows])
 
 
-def lane_keeping_steering(s: TrafficState, rows: np.ndarray, lane_heading: np.ndarray) -> np.ndarray:
-    """Steering (rad) that holds ``rows`` on their lane centrelines (lane heading [R] rad)."""
-    yaw = lateral_yaw_rate(
-        s.speed[rows], wrap_angle(lane_heading - s.heading[rows]), -s.lane_offset[rows], np.zeros(len(rows))
-    )
+def lane_keeping_steering(
+    s: TrafficState, rows: np.ndarray, lane_heading: np.ndarray, target_y: np.ndarray | None = None
+) -> np.ndarray:
+    """Steering (rad) that holds ``rows`` on their lane centrelines (lane heading [R] rad), or steers them toward
+    ``target_y`` [R] (m; NaN = the present lane) during an IDM lane change."""
+    error = -s.lane_offset[rows]
+    if target_y is not None:
+        error = np.where(np.isnan(target_y), error, np.clip(target_y - s.y[rows], -1.5, 1.5))
+    yaw = lateral_yaw_rate(s.speed[rows], wrap_angle(lane_heading - s.heading[rows]), error, np.zeros(len(rows)))
     return steering_for_yaw_rate(yaw, s.speed[rows], s.length[rows])
+
+
+#: MOBIL lane-change model of the IDM vehicles (highway-env's defaults): politeness, incentive threshold (m/s^2),
+#: and the largest braking imposed on the new follower (m/s^2).
+MOBIL_POLITENESS, MOBIL_THRESHOLD, MOBIL_SAFE_BRAKE = 0.0, 0.2, 2.0
+
+
+def _idm_free_and_gap(v: np.ndarray, v0: np.ndarray, dv: np.ndarray, gap: np.ndarray) -> np.ndarray:
+    """IDM acceleration (m/s^2) of speed v toward v0 behind a leader closing at dv over bumper gap (inf = none)."""
+    free = IDM_ACCEL * (1.0 - (np.maximum(v, 0.0) / np.maximum(v0, 1.0)) ** IDM_DELTA)
+    desired = IDM_GAP_M + np.maximum(0.0, v * IDM_HEADWAY_S + v * dv / (2.0 * np.sqrt(IDM_ACCEL * IDM_BRAKE)))
+    return free - np.where(np.isfinite(gap), IDM_ACCEL * (desired / np.maximum(gap, 0.5)) ** 2, 0.0)
+
+
+def mobil_targets(s: TrafficState, rows: np.ndarray, side_y: np.ndarray, own_accel: np.ndarray) -> np.ndarray:
+    """MOBIL decision of ``rows`` for a lane whose centre is at ``side_y`` [R] (m; NaN = no lane there).
+
+    Returns [R] the incentive (m/s^2) of moving there: the row's IDM acceleration behind its new leader minus
+    ``own_accel``, plus politeness times the new follower's change, or -inf where unsafe (the new follower would
+    brake harder than ``MOBIL_SAFE_BRAKE``) or where there is no lane.
+    """
+    others = s.active[None, :] & (np.abs(s.y[None, :] - side_y[:, None]) < 2.0)  # [R, N] vehicles in that lane
+    dx = s.x[None, :] - s.x[rows, None]
+    half = 0.5 * (s.length[None, :] + s.length[rows, None])
+    ahead = np.where(others & (dx > 0), dx - half, np.inf)
+    behind = np.where(others & (dx <= 0), -dx - half, np.inf)
+    lead, follow = ahead.argmin(axis=1), behind.argmin(axis=1)
+    g_lead, g_follow = ahead.min(axis=1), behind.min(axis=1)
+    v = s.speed[rows]
+    a_self = _idm_free_and_gap(v, s.target_speed[rows], v - s.speed[lead], g_lead)
+    vf = s.speed[follow]
+    a_follow_new = _idm_free_and_gap(vf, s.target_speed[follow], vf - v, g_follow)
+    has_f = np.isfinite(g_follow)
+    safe = ~has_f | (a_follow_new >= -MOBIL_SAFE_BRAKE)
+    incentive = a_self - own_accel + MOBIL_POLITENESS * np.where(has_f, a_follow_new, 0.0)
+    ok = safe & ~np.isnan(side_y) & (g_lead > 0) & (g_follow > 0)
+    return np.where(ok, incentive, -np.inf)
 
 
 def bicycle_step(s: TrafficState, rows: np.ndarray, dt: float) -> None:

@@ -166,12 +166,23 @@ def test_behavior_programs_set_the_latents():
     assert {b["program"] for b in info["behaviors"]} == {"sample"}
 
 
-def test_idm_share_gives_idm_vehicles():
+def test_idm_share_gives_idm_vehicles_that_change_lanes():
     env = make("TAE-Stress-v0", vehicles_count=20, idm_share=0.5)
     _, info = env.reset(seed=0)
     kinds = env.state.kind[1:21]
     assert (kinds == IDM).any() and (kinds == TAE).any()
     assert {b["controller"] for b in info["behaviors"]} == {"tae", "idm"}
+    env = make("TAE-Stress-v0", vehicles_count=30, idm_share=1.0, duration=15.0)
+    env.reset(seed=1)
+    s, changes = env.state, 0
+    start = env.lane_centre_y.copy()
+    done = False
+    while not done:
+        *_, terminated, truncated, info = env.step(1)
+        done = terminated or truncated
+    changes = int((np.abs(env.lane_centre_y - start)[s.kind == IDM] > 2.0).sum())
+    assert changes > 0  # MOBIL moved some of them
+    assert info["episode_metrics"]["background_collisions"] == 0
 
 
 def test_headway_knob_acts_in_closed_loop():
