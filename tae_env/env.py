@@ -841,7 +841,8 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
     10 Hz history of every vehicle, their neighbours and the lane graph; a tracking controller with feedforward and
     feedback follows each 3 s plan through the kinematic bicycle model. Each vehicle's behavior latents (an
     aggressiveness score in prior-sigma units, higher = shorter time headway, and an intention keep / left / right)
-    are set for the episode by a behavior program. A share ``idm_share`` of the vehicles is driven by IDM instead.
+    are set for the episode by a behavior program. A share ``idm_share`` of the vehicles is driven by IDM with
+    MOBIL lane changes instead.
 
     ## Action Space
     highway-env's ``DiscreteMetaAction`` (default, ``Discrete(5)``: LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER) or
