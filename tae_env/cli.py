@@ -157,6 +157,30 @@ def _cmd_eval_generator(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_eval_agent(args: argparse.Namespace) -> int:
+    from agents.evaluation import AgentEvalConfig, evaluate, markdown
+    from generators.atomic_io import atomic_write_json
+
+    behavior = None
+    if args.behavior is not None:
+        behavior = {"program": args.behavior}
+        if args.offset is not None:
+            behavior["offset"] = args.offset
+        if args.intention is not None:
+            behavior["intention"] = args.intention
+    elif args.offset is not None or args.intention is not None:
+        raise ValueError("--offset and --intention need --behavior sweep")
+    config = AgentEvalConfig(
+        policy=args.policy, env=args.env, behavior=behavior, episodes=args.episodes, seed=args.seed
+    )
+    result = evaluate(config, workers=args.workers, progress=not args.quiet)
+    print(markdown(result))
+    if args.json:
+        atomic_write_json(Path(args.json), result)
+        print(f"wrote {args.json}")
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from tae_env.demo import behavior_spec, demo_report, parse_values, run_demo
 
@@ -312,6 +336,28 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1), help="torch CPU threads")
     ev.add_argument("--json", help="write the results here")
     ev.set_defaults(func=_cmd_eval_generator)
+
+    ea = sub.add_parser(
+        "eval-agent",
+        help="evaluate an ego policy over fixed seeds (collision, at-fault and risky rates with 95% CIs)",
+        description="Run an ego policy for N episodes on seeds S ... S+N-1 (the same seeds for every policy "
+        "compared) and report the collision, at-fault and risky (min distance < 0.5 m) rates with Wilson 95% "
+        "intervals, and mean speed and distance travelled with t intervals. Prints a markdown row, writes JSON "
+        "with every episode.",
+    )
+    ea.add_argument("--policy", required=True, help="idm, keep-lane, behavior-aware, or the path of an SB3 .zip")
+    ea.add_argument("--env", default="TAE-Stress-v0", help="TAE-Stress-v0, TAE-Stress-Merge-v0 or a highway-env id")
+    ea.add_argument(
+        "--behavior", choices=["sample", "encode", "sweep"], default=None, help="behavior program (TAE-Stress envs)"
+    )
+    ea.add_argument("--offset", type=float, default=None, help="sweep: aggressiveness offset in prior sigma")
+    ea.add_argument("--intention", choices=["keep", "left", "right"], default=None, help="sweep: forced intention")
+    ea.add_argument("--episodes", type=int, default=100, help="episodes (default 100)")
+    ea.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+    ea.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    ea.add_argument("--json", help="write the results here")
+    ea.add_argument("--quiet", action="store_true", help="no progress bar")
+    ea.set_defaults(func=_cmd_eval_agent)
 
     demo = sub.add_parser(
         "demo",

@@ -200,6 +200,16 @@ class TAEPolicy:
             "window_intention_probs": self.calibrated_intentions(probs),
         }
 
+    @staticmethod
+    def select_context(ctx: dict, keep: np.ndarray) -> dict:
+        """The part of an :meth:`encode` context for the targets where ``keep`` [B] (bool) is True."""
+        mask = torch.as_tensor(np.asarray(keep, dtype=bool))
+        out = {k: v[keep] for k, v in ctx.items() if isinstance(v, np.ndarray)}
+        out["x"] = ctx["x"][mask]
+        out["lead"] = {k: v[mask] for k, v in ctx["lead"].items()}
+        out["latents"] = {k: v[mask] for k, v in ctx["latents"].items()}
+        return out
+
     @torch.inference_mode()
     def decode(
         self, ctx: dict, u_fixed: np.ndarray, intention: np.ndarray, v_desired: np.ndarray | None = None

@@ -1,0 +1,189 @@
+"""Evaluate an ego policy over fixed seeds: collision, at-fault and risky rates (Wilson 95 % intervals), mean speed
+and distance travelled (t intervals). The same seeds serve every policy compared (common random numbers).
+
+    tae-stress eval-agent --policy idm --env TAE-Stress-v0 --behavior sweep --offset 1.5 --episodes 200 --json r.json
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy import stats
+from tqdm import tqdm
+
+RATE_KEYS = ("collision", "at_fault", "risky")
+MEAN_KEYS = ("ego_mean_speed_mps", "ego_distance_m")
+
+
+@dataclass(frozen=True)
+class AgentEvalConfig:
+    """What to evaluate.
+
+    Attributes:
+        policy: ``idm``, ``keep-lane``, ``behavior-aware`` or the path of an SB3 ``.zip``.
+        env: a TAE-Stress id or a plain highway-env id (then ``behavior`` must stay None).
+        behavior: the TAE-Stress behavior program (a name or dict, see the env docstring); None = the env's.
+        episodes: number of episodes, seeds ``seed`` ... ``seed + episodes - 1``.
+        config: extra env config (dict).
+    """
+
+    policy: str
+    env: str = "TAE-Stress-v0"
+    behavior: Any = None
+    episodes: int = 100
+    seed: int = 0
+    config: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.episodes, int) or self.episodes < 1:
+            raise ValueError(f"episodes must be an integer >= 1, got {self.episodes!r}")
+        if not isinstance(self.config, dict):
+            raise ValueError(f"config must be a dict of env config keys, got {type(self.config).__name__}")
+        if self.behavior is not None and not self.env.startswith("TAE-Stress"):
+            raise ValueError(f"behavior programs apply to TAE-Stress envs only, not {self.env!r}")
+
+
+def _is_tae(env_id: str) -> bool:
+    return env_id.startswith("TAE-Stress") or env_id.startswith("tae_env:")
+
+
+def _episode_metrics_plain(env, info: dict, frames: dict) -> dict:
+    """Episode metrics of a plain highway-env env (collision only; fault and distances are not tracked there)."""
+    return {
+        "collision": bool(info.get("crashed", False)),
+        "at_fault": None,
+        "risky": None,
+        "ego_mean_speed_mps": frames["speed_sum"] / max(frames["steps"], 1),
+        "ego_distance_m": frames["distance"],
+    }
+
+
+_CACHE: dict = {}
+
+
+def _init_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def run_episode(task: tuple[AgentEvalConfig, int]) -> dict:
+    """One episode of ``config`` with ``seed``; returns the per-episode record."""
+    import gymnasium as gym
+    import highway_env  # noqa: F401  (registers highway-env's ids)
+
+    import tae_env  # noqa: F401  (registers the ids)
+    from agents.policies import make_policy
+
+    cfg, seed = task
+    key = (cfg.policy, cfg.env, repr(sorted(cfg.config.items())))
+    if key not in _CACHE:
+        _CACHE.clear()
+        try:
+            env = gym.make(cfg.env, config=dict(cfg.config)) if cfg.config else gym.make(cfg.env)
+        except gym.error.Error as exc:
+            raise ValueError(f"cannot make env {cfg.env!r} ({exc}); use TAE-Stress-v0, TAE-Stress-Merge-v0 or a "
+                             "highway-env id such as highway-v0") from exc  # fmt: skip
+        _CACHE[key] = (env, make_policy(cfg.policy))
+    env, policy = _CACHE[key]
+    options = {"behavior": cfg.behavior} if cfg.behavior is not None else None
+    obs, info = env.reset(seed=seed, options=options)
+    policy.reset(env)
+    frames = {"steps": 0, "speed_sum": 0.0, "distance": 0.0}
+    base = env.unwrapped
+    dt = 1.0 / base.config["policy_frequency"]
+    done = False
+    while not done:
+        obs, _, terminated, truncated, info = env.step(policy.act(obs, env))
+        done = terminated or truncated
+        frames["steps"] += 1
+        frames["speed_sum"] += float(base.vehicle.speed)
+        frames["distance"] += float(base.vehicle.speed) * dt
+    if "episode_metrics" in info:
+        m = info["episode_metrics"]
+        rec = {k: m[k] for k in (*RATE_KEYS, *MEAN_KEYS, "collision_type", "min_distance", "min_ttc")}
+    else:
+        rec = _episode_metrics_plain(env, info, frames)
+    rec["seed"] = seed
+    rec["steps"] = frames["steps"]
+    return rec
+
+
+def wilson(successes: int, n: int) -> list[float]:
+    """Wilson 95 % interval of a rate."""
+    ci = stats.binomtest(successes, n).proportion_ci(confidence_level=0.95, method="wilson")
+    return [float(ci.low), float(ci.high)]
+
+
+def mean_ci(values: np.ndarray) -> list[float]:
+    """Student-t 95 % interval of a mean."""
+    if len(values) < 2:
+        return [float("nan"), float("nan")]
+    half = stats.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / math.sqrt(len(values))
+    return [float(values.mean() - half), float(values.mean() + half)]
+
+
+def summarize(records: list[dict]) -> dict:
+    """Rates with Wilson intervals and means with t intervals over episode records."""
+    n = len(records)
+    out: dict[str, Any] = {"episodes": n}
+    for k in RATE_KEYS:
+        vals = [r[k] for r in records if r[k] is not None]
+        if not vals:
+            out[f"{k}_rate"] = None
+            continue
+        hits = int(sum(bool(v) for v in vals))
+        out[f"{k}_rate"] = hits / len(vals)
+        out[f"{k}_rate_ci95"] = wilson(hits, len(vals))
+    for k in MEAN_KEYS:
+        vals = np.asarray([r[k] for r in records], dtype=float)
+        out[f"{k}_mean"] = float(vals.mean())
+        out[f"{k}_ci95"] = mean_ci(vals)
+    return out
+
+
+def evaluate(config: AgentEvalConfig, workers: int = 1, progress: bool = True) -> dict:
+    """Run the episodes (in ``workers`` processes) and return the summary with the per-episode records."""
+    tasks = [(config, config.seed + i) for i in range(config.episodes)]
+    t0 = time.perf_counter()
+    if workers <= 1:
+        _init_worker()
+        records = [run_episode(t) for t in tqdm(tasks, desc=config.policy, disable=not progress)]
+    else:
+        with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker) as pool:
+            it = pool.map(run_episode, tasks, chunksize=2)
+            records = list(tqdm(it, total=len(tasks), desc=config.policy, disable=not progress))
+    return {
+        "config": asdict(config),
+        "seeds": [config.seed, config.seed + config.episodes - 1],
+        "wall_s": time.perf_counter() - t0,
+        "summary": summarize(records),
+        "episodes": records,
+    }
+
+
+def markdown(result: dict) -> str:
+    """A one-row markdown table of a result."""
+    s = result["summary"]
+
+    def rate(k: str) -> str:
+        if s.get(f"{k}_rate") is None:
+            return "n/a"
+        lo, hi = s[f"{k}_rate_ci95"]
+        return f"{s[f'{k}_rate']:.1%} [{lo:.1%}, {hi:.1%}]"
+
+    lo, hi = s["ego_mean_speed_mps_ci95"]
+    dlo, dhi = s["ego_distance_m_ci95"]
+    cfg = result["config"]
+    return (
+        "| policy | env | behavior | episodes | collision | at fault | risky | mean speed (m/s) | distance (m) |\n"
+        "|---|---|---|---|---|---|---|---|---|\n"
+        f"| {cfg['policy']} | {cfg['env']} | {cfg['behavior']} | {s['episodes']} | {rate('collision')} | "
+        f"{rate('at_fault')} | {rate('risky')} | {s['ego_mean_speed_mps_mean']:.2f} [{lo:.2f}, {hi:.2f}] | "
+        f"{s['ego_distance_m_mean']:.0f} [{dlo:.0f}, {dhi:.0f}] |"
+    )
