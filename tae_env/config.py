@@ -18,6 +18,9 @@ INTENTIONS = ("keep", "left", "right")
 #: Observation features the fast Kinematics builder supports.
 KINEMATIC_FEATURES = ("presence", "x", "y", "vx", "vy", "heading", "cos_h", "sin_h")
 
+#: Lane-change gap acceptance: share of the driver's time headway, smallest bumper gap (m), projection (s).
+DEFAULT_GAP_ACCEPTANCE: dict[str, float] = {"fraction": 0.3, "min_gap_m": 4.0, "horizon_s": 3.0}
+
 DEFAULT_BEHAVIOR: dict[str, Any] = {
     "program": "sample",
     "offset": 0.0,
@@ -63,6 +66,7 @@ def default_config(scenario: str) -> dict[str, Any]:
         "ego_spawn_fraction": 0.3,  # where the ego starts in its lane's queue: 0 = behind all traffic, 1 = ahead
         "collision_penalty": 1.0,  # subtracted from the reward on the step the ego crashes
         "risky_distance": 0.5,  # m, outline distance under which the ego's situation counts as risky
+        "gap_acceptance": dict(DEFAULT_GAP_ACCEPTANCE),  # lane-change gaps: max(min_gap_m, fraction*tau*v)
         "show_plans": False,  # draw the TAE plans in rgb_array frames
         "torch_threads": 1,  # torch intra-op threads set at construction; None leaves torch's setting alone
     }
@@ -208,6 +212,14 @@ def validate_config(config: Mapping[str, Any] | None, scenario: str) -> dict[str
     _number("ego_spawn_fraction", cfg["ego_spawn_fraction"], 0.0, 1.0)
     _number("collision_penalty", cfg["collision_penalty"], 0.0, 100.0)
     _number("risky_distance", cfg["risky_distance"], 0.0, 10.0)
+    ga = cfg["gap_acceptance"]
+    if not isinstance(ga, Mapping) or set(ga) - set(DEFAULT_GAP_ACCEPTANCE):
+        raise _fail("gap_acceptance", ga, f"a dict with keys among {sorted(DEFAULT_GAP_ACCEPTANCE)}")
+    ga = {**DEFAULT_GAP_ACCEPTANCE, **ga}
+    _number("gap_acceptance.fraction", ga["fraction"], 0.0, 5.0)
+    _number("gap_acceptance.min_gap_m", ga["min_gap_m"], 0.0, 100.0)
+    _number("gap_acceptance.horizon_s", ga["horizon_s"], 0.0, 10.0)
+    cfg["gap_acceptance"] = {k: float(v) for k, v in ga.items()}
     threads = cfg["torch_threads"]
     if threads is not None:
         _number("torch_threads", threads, 1, 256, integer=True)

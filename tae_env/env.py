@@ -41,10 +41,6 @@ FALLBACK_REASONS = ("none", "non_finite_plan", "plan_leaves_road", "emergency_br
 #: A TAE vehicle whose closing speed needs more than this deceleration (m/s^2) to stop 2 m behind its leader
 #: brakes with that deceleration (an override of TAE's longitudinal command, counted as a fallback).
 EMERGENCY_DECEL_MPS2 = 3.0
-#: Gap acceptance of lane changes: the smallest bumper gap (m), and the share of the driver's own time headway.
-GAP_MIN_M, GAP_ACCEPT_FRACTION = 4.0, 0.3
-#: Duration (s) over which gap acceptance projects the gaps.
-LANE_CHANGE_S = 3.0
 #: Time constant (s) with which keep-lane plans return to the lane centre.
 LANE_CENTRING_S = 1.5
 
@@ -392,9 +388,10 @@ class _TAEStress:
     def _gaps_accepted(self, rows: np.ndarray) -> np.ndarray:
         """[R] bool: the lane each row wants to move to has an acceptable gap.
 
-        A driver accepts a front and a rear bumper gap of at least ``max(GAP_MIN_M, GAP_ACCEPT_FRACTION * tau * v)``
-        with its own time headway tau (s) and the speed v of the vehicle behind the gap (its own for the front gap),
-        after ``LANE_CHANGE_S`` seconds of closing at the present speeds: aggressive drivers cut in closer.
+        A driver accepts a front and a rear bumper gap of at least ``max(min_gap_m, fraction * tau * v)`` with its
+        own time headway tau (s) and the speed v of the vehicle behind the gap (its own for the front gap), after
+        ``horizon_s`` seconds of closing at the present speeds (config ``gap_acceptance``): aggressive drivers cut in
+        closer.
         Vehicles within 2 m of the target lane's centre count.
         """
         s = self.state
@@ -408,13 +405,15 @@ class _TAEStress:
         half = 0.5 * (s.length[None, :] + s.length[rows, None])
         # gaps as they will be at the end of the manoeuvre if everyone keeps their speed
         closing = s.speed[None, :] - s.speed[rows, None]  # [R, N]: + = the other is faster
-        front_gap = np.where(in_lane & (dx >= 0), dx - half + np.minimum(closing, 0.0) * LANE_CHANGE_S, np.inf)
-        rear_gap = np.where(in_lane & (dx < 0), -dx - half - np.maximum(closing, 0.0) * LANE_CHANGE_S, np.inf)
+        ga = self.config["gap_acceptance"]
+        horizon = ga["horizon_s"]
+        front_gap = np.where(in_lane & (dx >= 0), dx - half + np.minimum(closing, 0.0) * horizon, np.inf)
+        rear_gap = np.where(in_lane & (dx < 0), -dx - half - np.maximum(closing, 0.0) * horizon, np.inf)
         front = front_gap.min(axis=1)
         rear = rear_gap.min(axis=1)
         rear_row = rear_gap.argmin(axis=1)
-        need_front = np.maximum(GAP_MIN_M, GAP_ACCEPT_FRACTION * tau * s.speed[rows])
-        need_rear = np.maximum(GAP_MIN_M, GAP_ACCEPT_FRACTION * tau * s.speed[rear_row])
+        need_front = np.maximum(ga["min_gap_m"], ga["fraction"] * tau * s.speed[rows])
+        need_rear = np.maximum(ga["min_gap_m"], ga["fraction"] * tau * s.speed[rear_row])
         return (front >= need_front) & (rear >= need_rear)
 
     def _behavior_table(self) -> list[dict]:
@@ -878,8 +877,10 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
     "intention": None | "keep" | "left" | "right" (sweep), "values": [{"headway_s" or "aggressiveness",
     "intention"}, ...] (fixed, nearest to the ego first), "affected": "all" | k}``; override per episode with
     ``reset(options={"behavior": ...})``), checkpoint, replan_interval, idm_share, ego_vehicle_type,
-    ego_spawn_fraction, collision_penalty, risky_distance (0.5 m), show_plans, torch_threads. Unknown keys and bad
-    values raise ``ValueError``.
+    ego_spawn_fraction, collision_penalty, risky_distance (0.5 m), gap_acceptance (``{"fraction": 0.3,
+    "min_gap_m": 4.0, "horizon_s": 3.0}``: lane changes wait for bumper gaps of at least
+    ``max(min_gap_m, fraction * tau * v)`` projected over ``horizon_s``; lower values give bolder cut-ins),
+    show_plans, torch_threads. Unknown keys and bad values raise ``ValueError``.
 
     Programs: ``sample`` draws each vehicle's aggressiveness from the prior and its intention from the training
     data's class frequencies; ``encode`` keeps TAE's most likely values (encoded at reset; intentions re-encoded

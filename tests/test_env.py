@@ -101,6 +101,8 @@ def test_pickle_round_trip_continues_identically(env_id):
         ({"behavior": {"program": "sweep", "intention": "up"}}, "behavior.intention"),
         ({"behavior": {"program": "sweep", "affected": -2}}, "behavior.affected"),
         ({"action": {"type": "MultiAgentAction"}}, "action"),
+        ({"gap_acceptance": {"fraction": -1.0}}, "gap_acceptance.fraction"),
+        ({"gap_acceptance": {"min_gap": 2.0}}, "gap_acceptance"),
     ],
 )
 def test_bad_config_names_key_and_allowed_values(config, match):
