@@ -174,6 +174,7 @@ def _cmd_eval_agent(args: argparse.Namespace) -> int:
         policy=args.policy, env=args.env, behavior=behavior, episodes=args.episodes, seed=args.seed
     )
     result = evaluate(config, workers=args.workers, progress=not args.quiet)
+    result["command"] = "tae-stress " + " ".join(sys.argv[1:])
     print(markdown(result))
     if args.json:
         atomic_write_json(Path(args.json), result)
