@@ -340,7 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ea = sub.add_parser(
         "eval-agent",
-        help="evaluate an ego policy over fixed seeds (collision, at-fault and risky rates with 95% CIs)",
+        help="evaluate an ego policy over fixed seeds (collision, at-fault and risky rates with 95%% intervals)",
         description="Run an ego policy for N episodes on seeds S ... S+N-1 (the same seeds for every policy "
         "compared) and report the collision, at-fault and risky (min distance < 0.5 m) rates with Wilson 95% "
         "intervals, and mean speed and distance travelled with t intervals. Prints a markdown row, writes JSON "
@@ -359,6 +359,10 @@ def build_parser() -> argparse.ArgumentParser:
     ea.add_argument("--json", help="write the results here")
     ea.add_argument("--quiet", action="store_true", help="no progress bar")
     ea.set_defaults(func=_cmd_eval_agent)
+
+    from agents.training import add_parser as add_train_agent
+
+    add_train_agent(sub)
 
     demo = sub.add_parser(
         "demo",
@@ -440,7 +444,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"tae-stress: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("tae-stress: interrupted; finished shards are kept, rerun with --resume to finish", file=sys.stderr)
+        print("tae-stress: interrupted; finished work is kept, rerun with --resume to continue", file=sys.stderr)
         return 130
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
+
 from tae_env.cli import main
 
 
@@ -44,3 +46,26 @@ def test_fit_headway_writes_json_and_plot(tmp_path, capsys):
     fit = json.loads(out.read_text())
     assert fit["best"] in ("lognormal", "gamma") and fit["n"] == 500
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        [],
+        ["data"],
+        ["data", "synth"],
+        ["train-generator"],
+        ["eval-generator"],
+        ["eval-agent"],
+        ["train-agent"],
+        ["demo"],
+        ["bench", "throughput"],
+    ],
+)
+def test_every_help_page_renders(command, capsys):
+    from tae_env.cli import build_parser
+
+    with pytest.raises(SystemExit) as exit_info:
+        build_parser().parse_args([*command, "--help"])
+    assert exit_info.value.code == 0
+    assert "usage: tae-stress" in capsys.readouterr().out
