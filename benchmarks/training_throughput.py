@@ -1,0 +1,71 @@
+"""SB3 PPO training timesteps/s on TAE-Stress-v0 (20 vehicles) against highway-fast-v0, interleaved in one process.
+
+Each round trains each model for ``--steps`` more timesteps (``learn(..., reset_num_timesteps=False)``) and times
+it; the median over rounds is reported. Same PPO settings for both (MlpPolicy, n_steps 256, batch 64, one env).
+
+    python -m benchmarks.training_throughput --json benchmarks/results/training_throughput.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+from benchmarks.report import header, publish
+
+
+def _model(env_id: str, config: dict, seed: int):
+    import gymnasium as gym
+    import highway_env  # noqa: F401
+    from stable_baselines3 import PPO
+
+    import tae_env  # noqa: F401
+
+    env = gym.make(env_id, config=config)
+    return PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=seed, verbose=0, device="cpu")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--rounds", type=int, default=4, help="interleaved rounds (default 4)")
+    parser.add_argument("--steps", type=int, default=512, help="timesteps per model and round (default 512)")
+    parser.add_argument("--vehicles", type=int, default=20, help="TAE-Stress-v0 vehicles (default 20)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", help="write the result here")
+    args = parser.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    models = {
+        "TAE-Stress-v0": _model("TAE-Stress-v0", {"vehicles_count": args.vehicles}, args.seed),
+        "highway-fast-v0": _model("highway-fast-v0", {}, args.seed),
+    }
+    rates: dict[str, list[float]] = {k: [] for k in models}
+    for r in range(args.rounds):
+        for name, model in models.items():
+            t0 = time.perf_counter()
+            model.learn(total_timesteps=args.steps, reset_num_timesteps=False)
+            rates[name].append(args.steps / (time.perf_counter() - t0))
+            print(f"round {r + 1}/{args.rounds} {name}: {rates[name][-1]:.1f} timesteps/s", flush=True)
+    med = {k: statistics.median(v) for k, v in rates.items()}
+    ratio = med["TAE-Stress-v0"] / med["highway-fast-v0"]
+    result = {
+        **header("training_throughput", argv),
+        "settings": vars(args),
+        "timesteps_per_s_rounds": rates,
+        "timesteps_per_s_median": med,
+        "ratio": ratio,
+        "target": {"ratio>=3": ratio >= 3.0},
+        "notes": "highway-fast-v0 at its defaults (20 vehicles, 5 Hz simulation, background collisions unchecked); "
+        "TAE-Stress-v0 at its defaults (10 Hz simulation, 1 Hz policy, all collisions checked) with the given "
+        "vehicles; one env each, one torch thread.",
+    }
+    print(f"\nPPO timesteps/s (median of {args.rounds} rounds): TAE-Stress-v0 {med['TAE-Stress-v0']:.1f}, "
+          f"highway-fast-v0 {med['highway-fast-v0']:.1f}, ratio {ratio:.2f}x (target >= 3x)")  # fmt: skip
+    publish(result, args.json)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
