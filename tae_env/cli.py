@@ -170,8 +170,12 @@ def _cmd_eval_agent(args: argparse.Namespace) -> int:
             behavior["intention"] = args.intention
     elif args.offset is not None or args.intention is not None:
         raise ValueError("--offset and --intention need --behavior sweep")
+    try:
+        env_config = json.loads(args.env_config) if args.env_config else {}
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--env-config is not valid JSON ({exc}); e.g. '{{\"idm_share\": 1.0}}'") from exc
     config = AgentEvalConfig(
-        policy=args.policy, env=args.env, behavior=behavior, episodes=args.episodes, seed=args.seed
+        policy=args.policy, env=args.env, behavior=behavior, episodes=args.episodes, seed=args.seed, config=env_config
     )
     result = evaluate(config, workers=args.workers, progress=not args.quiet)
     result["command"] = "tae-stress " + " ".join(sys.argv[1:])
@@ -355,6 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
     ea.add_argument("--intention", choices=["keep", "left", "right"], default=None, help="sweep: forced intention")
     ea.add_argument("--episodes", type=int, default=100, help="episodes (default 100)")
     ea.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+    ea.add_argument("--env-config", default=None, help="extra env config as JSON, e.g. '{\"idm_share\": 1.0}'")
     ea.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     ea.add_argument("--json", help="write the results here")
     ea.add_argument("--quiet", action="store_true", help="no progress bar")
