@@ -14,13 +14,14 @@ import json
 import math
 import os
 import statistics
-import tempfile
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from generators.atomic_io import atomic_path
 
 #: Behavior programs the demo offers (see the env docstring).
 DEMO_PROGRAMS = ("sample", "encode", "sweep", "fixed")
@@ -161,10 +162,7 @@ def write_video(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: floa
         raise ValueError("no frames to write")
     if not (math.isfinite(fps) and fps > 0):
         raise ValueError(f"--fps {fps!r}: expected frames per second > 0")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=path.suffix) as tmp:
         if path.suffix.lower() == ".gif":
             from PIL import Image
 
@@ -181,12 +179,6 @@ def write_video(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: floa
             import imageio.v2 as imageio
 
             imageio.mimwrite(tmp, [np.asarray(f, dtype=np.uint8) for f in frames], fps=fps, macro_block_size=1)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return path
 
 

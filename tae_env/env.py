@@ -682,36 +682,28 @@ class _TAEStress:
         self._ego_touching = bool(len(i)) and bool(((i == 0) | (j == 0)).any())
         if not len(i):
             return
-        lat = None
-        for a, b in zip(i.tolist(), j.tolist(), strict=True):
-            pair = (min(a, b), max(a, b))
-            if 0 in pair:
+        cache: dict[str, np.ndarray] = {}
+
+        def typed(a: int, b: int) -> tuple[str, int]:
+            """Collision type and the row at fault (against an obstacle: the moving vehicle)."""
+            if OBSTACLE in (s.kind[a], s.kind[b]):
+                return "obstacle", (a if s.kind[b] == OBSTACLE else b)
+            if not cache:
+                cache["lat"] = self._lateral_speed()
+                cache["recent"] = (self.time_s - self.last_lane_change) < RECENT_LANE_CHANGE_S
+            return classify_collision(a, b, s.x, s.y, cache["lat"], cache["recent"], s.width)
+
+        for a, b in zip(np.minimum(i, j).tolist(), np.maximum(i, j).tolist(), strict=True):
+            if a == 0:
                 if self.metrics.collision is None:
-                    other = pair[1]
-                    if s.kind[other] == OBSTACLE:
-                        kind, fault = "obstacle", 0
-                    else:
-                        lat = self._lateral_speed() if lat is None else lat
-                        recent = (self.time_s - self.last_lane_change) < RECENT_LANE_CHANGE_S
-                        kind, fault = classify_collision(0, other, s.x, s.y, lat, recent, s.width)
-                    self.metrics.collision = {
-                        "partner": other,
-                        "type": kind,
-                        "at_fault": fault == 0,
-                        "time_s": self.time_s,
-                    }
+                    kind, fault = typed(0, b)
+                    self.metrics.collision = {"partner": b, "type": kind, "at_fault": fault == 0, "time_s": self.time_s}
                 self.vehicle.crashed = True
-                s.crashed[pair[1]] = s.kind[pair[1]] != OBSTACLE
-            elif pair not in self.metrics.background_pairs:
-                if OBSTACLE in (s.kind[a], s.kind[b]):
-                    kind = "obstacle"
-                else:
-                    lat = self._lateral_speed() if lat is None else lat
-                    recent = (self.time_s - self.last_lane_change) < RECENT_LANE_CHANGE_S
-                    kind, _ = classify_collision(a, b, s.x, s.y, lat, recent, s.width)
-                self.metrics.background_pairs.add(pair)
-                self.metrics.background_collision_types[kind] += 1
-                for r in pair:
+                s.crashed[b] = s.kind[b] != OBSTACLE
+            elif (a, b) not in self.metrics.background_pairs:
+                self.metrics.background_pairs.add((a, b))
+                self.metrics.background_collision_types[typed(a, b)[0]] += 1
+                for r in (a, b):
                     s.crashed[r] = s.kind[r] != OBSTACLE
         s.crashed[0] = self.vehicle.crashed
 
