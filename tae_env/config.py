@@ -19,7 +19,13 @@ INTENTIONS = ("keep", "left", "right")
 KINEMATIC_FEATURES = ("presence", "x", "y", "vx", "vy", "heading", "cos_h", "sin_h")
 
 #: Lane-change gap acceptance: share of the driver's time headway, smallest bumper gap (m), projection (s).
-DEFAULT_GAP_ACCEPTANCE: dict[str, float] = {"fraction": 0.3, "min_gap_m": 4.0, "horizon_s": 3.0}
+DEFAULT_GAP_ACCEPTANCE: dict[str, float] = {
+    "fraction": 0.3,
+    "min_gap_m": 4.0,
+    "horizon_s": 3.0,
+    "imposed_decel_mps2": 0.0,
+    "decel_exponent": 2.0,
+}
 
 DEFAULT_BEHAVIOR: dict[str, Any] = {
     "program": "sample",
@@ -27,6 +33,8 @@ DEFAULT_BEHAVIOR: dict[str, Any] = {
     "intention": None,
     "values": None,
     "affected": "all",
+    "shift": 0.0,
+    "shift_vehicles": "all",
 }
 
 
@@ -146,6 +154,12 @@ def validate_behavior(spec: Any, vehicles_count: int, key: str = "behavior") -> 
         raise _fail(f"{key}.values", out["values"], 'None unless program is "fixed"')
     if out["program"] != "sweep" and out["offset"] != 0.0:
         raise _fail(f"{key}.offset", out["offset"], '0 unless program is "sweep"')
+    out["shift"] = float(_number(f"{key}.shift", out["shift"], -4.0, 4.0))
+    k = out["shift_vehicles"]
+    if k != "all" and (isinstance(k, bool) or not isinstance(k, int) or k < 0):
+        raise _fail(f"{key}.shift_vehicles", k, '"all" or an integer k >= 0 (the k background vehicles tilted)')
+    if out["program"] != "sample" and out["shift"] != 0.0:
+        raise _fail(f"{key}.shift", out["shift"], '0 unless program is "sample"')
     if out["program"] not in ("sweep",) and out["intention"] is not None:
         raise _fail(f"{key}.intention", out["intention"], 'None unless program is "sweep"')
     return out
@@ -219,6 +233,8 @@ def validate_config(config: Mapping[str, Any] | None, scenario: str) -> dict[str
     _number("gap_acceptance.fraction", ga["fraction"], 0.0, 5.0)
     _number("gap_acceptance.min_gap_m", ga["min_gap_m"], 0.0, 100.0)
     _number("gap_acceptance.horizon_s", ga["horizon_s"], 0.0, 10.0)
+    _number("gap_acceptance.imposed_decel_mps2", ga["imposed_decel_mps2"], 0.0, 20.0)
+    _number("gap_acceptance.decel_exponent", ga["decel_exponent"], 0.0, 10.0)
     cfg["gap_acceptance"] = {k: float(v) for k, v in ga.items()}
     threads = cfg["torch_threads"]
     if threads is not None:

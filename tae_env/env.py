@@ -154,6 +154,7 @@ class _TAEStress:
         obs = self.observation_type.observe()
         info = self._step_info()
         info["behaviors"] = self.behaviors
+        info["log_likelihood_ratio"] = self.log_likelihood_ratio
         if self.render_mode == "human":
             self.render()
         return obs, info
@@ -197,18 +198,25 @@ class _TAEStress:
         chain_of = rng.integers(len(chains), size=n_bg)
         speeds = rng.uniform(Vehicle.DEFAULT_INITIAL_SPEEDS[0], Vehicle.DEFAULT_INITIAL_SPEEDS[1], size=n_bg)
         u_spawn = rng.standard_normal(n_bg + 1)
-        tau = np.exp(mu + sigma * u_spawn)
         idm = rng.random(n_bg) < cfg["idm_share"]
         jitter = rng.uniform(0.0, 20.0, size=len(chains))
+        # an importance-sampling proposal: the tilted background draws come from N(-shift, 1), not N(0, 1)
+        spec = self._episode_behavior
+        shift = spec["shift"] if spec["program"] == "sample" else 0.0
+        tilted = np.zeros(n_bg + 1, dtype=bool)
+        if shift != 0.0:
+            tilted[self._nearest_in_queue(chains, chain_of, ego_chain, jitter, spec["shift_vehicles"])] = True
+        u_spawn[tilted] -= shift
+        self.proposal_tilted = np.flatnonzero(tilted)  # ids into spawn_draws drawn from the proposal
+        self.spawn_draws = u_spawn.copy()  # [1 + vehicles_count] scores drawn at spawn (0 = the ego's spacing)
+        self.log_likelihood_ratio = float(np.sum(shift * u_spawn[tilted] + 0.5 * shift * shift))  # ln p/q
+        tau = np.exp(mu + sigma * u_spawn)
         # queue per chain, from the back: (vehicle, is_ego); the ego sits at ego_spawn_fraction of its queue
         speed_all = np.concatenate([[25.0], speeds])
         gap = np.maximum(tau * speed_all, 12.0) / cfg["vehicles_density"]
         xs = np.full(n_bg + 1, np.nan)
         for c, chain in enumerate(chains):
-            members = list(np.flatnonzero(chain_of == c) + 1)
-            if c == ego_chain:
-                slot = int(round(cfg["ego_spawn_fraction"] * len(members)))
-                members.insert(slot, 0)
+            members = self._queue_members(chains, chain_of, ego_chain, c)
             x = lt.x_start[chain[0]] + 10.0 + jitter[c]
             end = lt.x_end[chain[-1]] - 80.0
             for m in members:
@@ -274,6 +282,31 @@ class _TAEStress:
         self.bg_objects = [ArrayVehicle(self.road, s, r, lt.index) for r in range(1, len(rows))]
         self.road.vehicles = [ego, *self.bg_objects]
         self.bg_rows = np.arange(1, len(rows))
+
+    def _queue_members(self, chains: list, chain_of: np.ndarray, ego_chain: int, c: int) -> list[int]:
+        """Vehicle ids (0 = ego, background i + 1) of chain ``c``'s spawn queue, from the back."""
+        members = list(np.flatnonzero(chain_of == c) + 1)
+        if c == ego_chain:
+            members.insert(int(round(self.config["ego_spawn_fraction"] * len(members))), 0)
+        return members
+
+    def _nearest_in_queue(
+        self, chains: list, chain_of: np.ndarray, ego_chain: int, jitter: np.ndarray, k: int | str
+    ) -> np.ndarray:
+        """Ids of the ``k`` background vehicles ("all" = every one) nearest the ego's place in the spawn queues, by
+        nominal positions (every gap at the prior's median headway and 25 m/s, plus 5 m per chain apart), so that
+        the choice does not depend on the aggressiveness draws."""
+        if k == "all":
+            return np.arange(1, len(chain_of) + 1)
+        gap = max(math.exp(self.policy.mu) * 25.0, 12.0) / self.config["vehicles_density"]
+        nominal = np.zeros(len(chain_of) + 1)
+        lane_apart = np.zeros(len(chain_of) + 1)
+        for c, chain in enumerate(chains):
+            members = self._queue_members(chains, chain_of, ego_chain, c)
+            nominal[members] = self.lanes.x_start[chain[0]] + jitter[c] + gap * np.arange(len(members))
+            lane_apart[members] = abs(c - ego_chain)
+        dist = np.abs(nominal[1:] - nominal[0]) + 5.0 * lane_apart[1:]
+        return np.argsort(dist, kind="stable")[: int(k)] + 1
 
     # --- behaviors --------------------------------------------------------------------------------------------
     def _assign_behaviors(self) -> None:
@@ -406,15 +439,78 @@ class _TAEStress:
         # gaps as they will be at the end of the manoeuvre if everyone keeps their speed
         closing = s.speed[None, :] - s.speed[rows, None]  # [R, N]: + = the other is faster
         ga = self.config["gap_acceptance"]
+        need_front = np.maximum(ga["min_gap_m"], ga["fraction"] * tau * s.speed[rows])
+        if ga["imposed_decel_mps2"] > 0.0:
+            # the new follower (and the changer toward its new leader) keeps closing for horizon_s seconds, then
+            # brakes; the driver accepts the braking this asks for up to b(tau) = b_ref (tau_median / tau)^exponent
+            react = ga["horizon_s"]
+            front_now = np.where(in_lane & (dx >= 0), dx - half, np.inf)
+            rear_now = np.where(in_lane & (dx < 0), -dx - half, np.inf)
+            front_row, rear_row = front_now.argmin(axis=1), rear_now.argmin(axis=1)
+            front, rear = front_now.min(axis=1), rear_now.min(axis=1)
+            idx = np.arange(len(rows))
+            close_f = np.where(np.isfinite(front), np.maximum(-closing[idx, front_row], 0.0), 0.0)
+            close_r = np.where(np.isfinite(rear), np.maximum(closing[idx, rear_row], 0.0), 0.0)
+            need_rear = np.maximum(ga["min_gap_m"], ga["fraction"] * tau * s.speed[rear_row])
+            room_f = np.maximum(front - close_f * react - ga["min_gap_m"], 0.1)
+            room_r = np.maximum(rear - close_r * react - ga["min_gap_m"], 0.1)
+            b = ga["imposed_decel_mps2"] * (math.exp(mu) / tau) ** ga["decel_exponent"]
+            ok_decel = (close_f**2 / (2 * room_f) <= b) & (close_r**2 / (2 * room_r) <= b)
+            return (front >= need_front) & (rear >= need_rear) & ok_decel
         horizon = ga["horizon_s"]
         front_gap = np.where(in_lane & (dx >= 0), dx - half + np.minimum(closing, 0.0) * horizon, np.inf)
         rear_gap = np.where(in_lane & (dx < 0), -dx - half - np.maximum(closing, 0.0) * horizon, np.inf)
         front = front_gap.min(axis=1)
         rear = rear_gap.min(axis=1)
         rear_row = rear_gap.argmin(axis=1)
-        need_front = np.maximum(ga["min_gap_m"], ga["fraction"] * tau * s.speed[rows])
         need_rear = np.maximum(ga["min_gap_m"], ga["fraction"] * tau * s.speed[rear_row])
         return (front >= need_front) & (rear >= need_rear)
+
+    def set_behavior(self, rows, aggressiveness, intention) -> None:
+        """Set the behavior latents of TAE vehicles from now on; the next replan (every ``replan_interval``) uses
+        them.
+
+        Args:
+            rows: state rows of TAE background vehicles (an int or a sequence; see ``bg_rows``).
+            aggressiveness: score(s) in prior sigma (+ = bolder, shorter time headway), one per row or one for all.
+            intention: 0 keep, 1 left, 2 right (one per row or one for all). A lane change that is not already
+                under way in that direction starts (through the usual feasibility and gap-acceptance checks; a
+                change toward a missing lane becomes keep and counts as infeasible); keep stops any change. The
+                rows are no longer free: after a finished change they keep their lane until told otherwise.
+
+        Rows that are inactive or crashed are ignored. Raises ``ValueError`` for rows that are not TAE vehicles,
+        non-finite scores or other intentions. The reset-time ``behaviors`` table is not changed.
+        """
+        if self.state is None:
+            raise RuntimeError("call reset() before set_behavior()")
+        s = self.state
+        rows = np.atleast_1d(np.asarray(rows, dtype=np.int64))
+        agg = np.broadcast_to(np.asarray(aggressiveness, dtype=float), rows.shape)
+        want = np.broadcast_to(np.asarray(intention, dtype=np.int64), rows.shape)
+        if len(np.unique(rows)) != len(rows):
+            raise ValueError(f"rows {rows.tolist()} must not repeat")
+        if ((rows < 0) | (rows >= s.n)).any() or (s.kind[rows] != TAE).any():
+            raise ValueError(f"rows {rows.tolist()} must all be TAE background vehicles (kind TAE)")
+        if not np.isfinite(agg).all():
+            raise ValueError(f"aggressiveness {agg.tolist()} must be finite")
+        if ((want < 0) | (want > 2)).any():
+            raise ValueError(f"intention {want.tolist()} must be 0 (keep), 1 (left) or 2 (right)")
+        live = s.active[rows] & ~s.crashed[rows]
+        rows, agg, want = rows[live], agg[live], want[live]
+        if not len(rows):
+            return
+        self.u_fixed[rows] = -agg
+        self.program[rows] = "set_behavior"
+        self.use_prior_rates[rows] = False
+        self.baseline[rows] = 0
+        starts = (want > 0) & (self.intention[rows] != want)
+        keep = rows[want == 0]
+        self.intention[keep] = 0
+        self.lane_change_active[keep] = False
+        self.intention[rows[starts]] = want[starts]
+        self._start_lane_changes(rows[starts], count_infeasible=True)
+        for r, a in zip(rows.tolist(), agg.tolist(), strict=True):
+            self.bg_objects[r - 1].color = _aggressiveness_colour(a)
 
     def _behavior_table(self) -> list[dict]:
         s = self.state
@@ -774,6 +870,7 @@ class _TAEStress:
         """The episode's metrics so far (the final step's ``info['episode_metrics']``)."""
         out = self.metrics.summary(self.behaviors, np.arange(self.state.n))
         out["vehicles_spawned"] = self.spawned_count
+        out["log_likelihood_ratio"] = self.log_likelihood_ratio
         return out
 
     # --- rendering ----------------------------------------------------------------------------------------------
@@ -867,18 +964,24 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
     screen_height, centering_position, scaling, show_trajectories, render_agent, real_time_rendering. Own keys:
     ``behavior`` (a program name or ``{"program": "sample" | "encode" | "sweep" | "fixed", "offset": sigma (sweep),
     "intention": None | "keep" | "left" | "right" (sweep), "values": [{"headway_s" or "aggressiveness",
-    "intention"}, ...] (fixed, nearest to the ego first), "affected": "all" | k}``; override per episode with
-    ``reset(options={"behavior": ...})``), checkpoint, replan_interval, idm_share, ego_vehicle_type,
-    ego_spawn_fraction, collision_penalty, risky_distance (0.5 m), gap_acceptance (``{"fraction": 0.3,
-    "min_gap_m": 4.0, "horizon_s": 3.0}``: lane changes wait for bumper gaps of at least
-    ``max(min_gap_m, fraction * tau * v)`` projected over ``horizon_s``; lower values give bolder cut-ins),
-    show_plans, torch_threads. Unknown keys and bad values raise ``ValueError``.
+    "intention"}, ...] (fixed, nearest to the ego first), "affected": "all" | k, "shift": sigma (sample)}``;
+    override per episode with ``reset(options={"behavior": ...})``), checkpoint, replan_interval, idm_share,
+    ego_vehicle_type, ego_spawn_fraction, collision_penalty, risky_distance (0.5 m), gap_acceptance
+    (``{"fraction": 0.3, "min_gap_m": 4.0, "horizon_s": 3.0, "imposed_decel_mps2": 0.0, "decel_exponent": 2.0}``:
+    lane changes wait for bumper gaps of at least ``max(min_gap_m, fraction * tau * v)`` projected over
+    ``horizon_s``; lower values give bolder cut-ins; with ``imposed_decel_mps2`` b > 0 the gaps are taken as they
+    are and the new follower, closing for ``horizon_s`` before it brakes, may be asked to brake up to
+    ``b * (tau_median / tau) ** decel_exponent``, so aggressive drivers force harder braking), show_plans,
+    torch_threads. Unknown keys and bad values raise ``ValueError``.
 
     Programs: ``sample`` draws each vehicle's aggressiveness from the prior and its intention from the training
-    data's class frequencies; ``encode`` keeps TAE's most likely values (encoded at reset; intentions re-encoded
-    at every replan); ``sweep`` adds ``offset`` sigma to the encoded aggressiveness and optionally forces an
-    intention; ``fixed`` sets explicit values. Commanded lane changes end (back to keep) when done; infeasible ones
-    (no lane on that side) become keep and are counted. Vehicles whose lane ends change toward the continuing lane.
+    data's class frequencies (with ``shift`` s, the background draws come from N(-s, 1) instead of the prior
+    N(0, 1) of the score u, a proposal s sigma more aggressive for importance sampling;
+    ``info["log_likelihood_ratio"]`` at reset and in ``episode_metrics`` is ln p/q of the episode's draws);
+    ``encode`` keeps TAE's most likely values (encoded at reset; intentions re-encoded at every replan); ``sweep``
+    adds ``offset`` sigma to the encoded aggressiveness and optionally forces an intention; ``fixed`` sets explicit
+    values. Commanded lane changes end (back to keep) when done; infeasible ones (no lane on that side) become keep
+    and are counted. Vehicles whose lane ends change toward the continuing lane.
 
     Every step's ``info`` has ``crashed``, ``risky``, ``min_distance`` (m), ``min_ttc`` (s), ``at_fault``,
     ``collision_type`` and ``background_collisions`` so far; the reset info has ``behaviors`` (per vehicle), and

@@ -1,0 +1,229 @@
+"""Importance-sampled naturalistic collision rate: rare collisions estimated from episodes under a proposal tilted
+toward aggressive latents, against naive Monte Carlo.
+
+Under the natural prior every background vehicle's aggressiveness score u (the standard score of ln time headway)
+is drawn from N(0, 1). The proposal draws them from N(-shift, 1), ``shift`` sigma more aggressive (the env's
+``{"program": "sample", "shift": shift}``); each episode is weighted by the likelihood ratio of its draws,
+w = prod p(u_i) / q(u_i) = exp(sum(shift * u_i + shift^2 / 2)) (``episode_metrics["log_likelihood_ratio"]``), so
+mean(w * 1[event]) is an unbiased estimate of the event's rate under the natural prior. The 95% interval is a
+Student-t interval of that mean (and a seeded bootstrap percentile interval beside it).
+
+Three runs on disjoint seeds: a long naive run (the reference), the IS run with N episodes, and the naive estimate
+from the first N episodes of the reference. Events: ``collision`` (the ego collides) and ``any_collision`` (the
+ego or any pair of background vehicles collides). Reported per event: the estimates with intervals, whether the IS
+estimate's interval covers the reference, and the per-episode variance of the IS terms against the naive variance
+p (1 - p) at the reference rate (their ratio is the factor by which IS needs fewer episodes).
+
+    tae-stress bench importance --env TAE-Stress-Merge-v0 --shift 0.6 --episodes 400 --reference-episodes 4000 \\
+        --json benchmarks/results/importance.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+from tqdm import tqdm
+
+from benchmarks.report import header, publish
+from generators.atomic_io import atomic_write_json
+
+IDM_EGO = "highway_env.vehicle.behavior.IDMVehicle"
+EVENTS = ("collision", "any_collision")
+IS_SEED_BASE = 1_000_000  # the IS run's seeds, disjoint from the reference run's
+
+_ENV = None
+
+
+def _init_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def run_episode(task: tuple[str, float, int, dict, int | str]) -> dict:
+    """One episode of ``env_id`` under ``sample`` behaviors with ``shift`` and ``seed``, highway-env's IDM+MOBIL
+    vehicle as the ego; returns the events and ln p/q of the episode's draws."""
+    import gymnasium as gym
+
+    import tae_env  # noqa: F401  (registers the ids)
+
+    global _ENV
+    env_id, shift, seed, config, tilted = task
+    key = (env_id, tuple(sorted(config.items())))
+    if _ENV is None or _ENV[0] != key:
+        _ENV = (key, gym.make(env_id, config={"ego_vehicle_type": IDM_EGO, **config}).unwrapped)
+    env = _ENV[1]
+    env.reset(seed=seed, options={"behavior": {"program": "sample", "shift": shift, "shift_vehicles": tilted}})
+    done = False
+    while not done:
+        *_, terminated, truncated, info = env.step(1)
+        done = terminated or truncated
+    m = info["episode_metrics"]
+    return {
+        "seed": seed,
+        "shift": shift,
+        "collision": bool(m["collision"]),
+        "any_collision": bool(m["collision"] or m["background_collisions"] > 0),
+        "log_likelihood_ratio": float(m["log_likelihood_ratio"]),
+    }
+
+
+def _run(tasks: list[tuple], workers: int, desc: str) -> list[dict]:
+    if workers <= 1:
+        _init_worker()
+        return [run_episode(t) for t in tqdm(tasks, desc=desc)]
+    with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker) as pool:
+        return list(tqdm(pool.map(run_episode, tasks, chunksize=4), total=len(tasks), desc=desc))
+
+
+def mean_interval(terms: np.ndarray) -> list[float]:
+    """Student-t 95% interval of the mean of ``terms``."""
+    n = len(terms)
+    half = stats.t.ppf(0.975, n - 1) * terms.std(ddof=1) / math.sqrt(n) if n > 1 else float("nan")
+    return [float(terms.mean() - half), float(terms.mean() + half)]
+
+
+def bootstrap_interval(terms: np.ndarray, seed: int) -> list[float]:
+    """Percentile bootstrap 95% interval of the mean of ``terms`` (seeded)."""
+    if terms.std() == 0.0:
+        return [float(terms.mean()), float(terms.mean())]
+    res = stats.bootstrap((terms,), np.mean, confidence_level=0.95, method="percentile", rng=seed, n_resamples=4000)
+    return [float(res.confidence_interval.low), float(res.confidence_interval.high)]
+
+
+def wilson(hits: int, n: int) -> list[float]:
+    ci = stats.binomtest(hits, n).proportion_ci(confidence_level=0.95, method="wilson")
+    return [float(ci.low), float(ci.high)]
+
+
+def estimate(reference: list[dict], proposal: list[dict], n: int, seed: int = 0) -> dict:
+    """The estimates per event from the reference (naive, long), its first ``n`` episodes and the IS run."""
+    w = np.exp(np.array([r["log_likelihood_ratio"] for r in proposal]))
+    out: dict = {
+        "weights": {
+            "mean": float(w.mean()),  # E_q[w] = 1 in expectation
+            "effective_sample_size": float(w.sum() ** 2 / (w * w).sum()),
+            "max_share": float(w.max() / w.sum()),
+        }
+    }
+    for ev in EVENTS:
+        ref = np.array([r[ev] for r in reference], dtype=float)
+        naive = ref[:n]
+        hit = np.array([r[ev] for r in proposal], dtype=float)
+        terms = w * hit
+        p_ref = float(ref.mean())
+        ci_is = mean_interval(terms)
+        var_naive = p_ref * (1.0 - p_ref)
+        var_is = float(terms.var(ddof=1))
+        out[ev] = {
+            "reference": {"episodes": len(ref), "rate": p_ref, "ci95": wilson(int(ref.sum()), len(ref))},
+            "naive": {"episodes": n, "rate": float(naive.mean()), "ci95": wilson(int(naive.sum()), n)},
+            "importance": {
+                "episodes": len(terms),
+                "rate": float(terms.mean()),
+                "ci95": ci_is,
+                "ci95_bootstrap": bootstrap_interval(terms, seed),
+                "proposal_event_rate": float(hit.mean()),
+            },
+            "importance_covers_reference": bool(ci_is[0] <= p_ref <= ci_is[1]),
+            "per_episode_variance": {"naive_at_reference_rate": var_naive, "importance": var_is},
+            "variance_ratio_naive_over_importance": (var_naive / var_is) if var_is > 0 else None,
+        }
+    return out
+
+
+def run(args: argparse.Namespace, argv: list[str] | None = None, command: str | None = None) -> dict:
+    if args.episodes < 2 or args.reference_episodes < args.episodes:
+        raise ValueError(
+            f"need --episodes >= 2 and --reference-episodes >= --episodes, got {args.episodes} and "
+            f"{args.reference_episodes}"
+        )
+    if args.shift <= 0.0:
+        raise ValueError(f"--shift must be > 0 (sigma toward aggressive), got {args.shift}")
+    try:
+        config = json.loads(args.env_config) if args.env_config else {}
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--env-config is not valid JSON ({exc}); e.g. '{{\"vehicles_count\": 20}}'") from exc
+    tilted = "all" if args.tilted == "all" else int(args.tilted)
+    t0 = time.perf_counter()
+    ref_tasks = [(args.env, 0.0, args.seed + i, config, tilted) for i in range(args.reference_episodes)]
+    is_tasks = [(args.env, args.shift, IS_SEED_BASE + args.seed + i, config, tilted) for i in range(args.episodes)]
+    reference = _run(ref_tasks, args.workers, "naive (reference)")
+    proposal = _run(is_tasks, args.workers, f"proposal shift {args.shift:+g}")
+    result = header("importance", argv)
+    if command:
+        result["command"] = command
+    result.update(
+        {
+            "env": args.env,
+            "ego": IDM_EGO,
+            "env_config": config,
+            "shift_sigma": args.shift,
+            "tilted_vehicles": tilted,
+            "seeds": {
+                "reference": [args.seed, args.seed + args.reference_episodes - 1],
+                "importance": [IS_SEED_BASE + args.seed, IS_SEED_BASE + args.seed + args.episodes - 1],
+            },
+            "wall_s": time.perf_counter() - t0,
+            "estimates": estimate(reference, proposal, args.episodes, seed=args.seed),
+            "episodes": {"reference": reference, "importance": proposal},
+        }
+    )
+    print(markdown(result))
+    publish({k: v for k, v in result.items() if k != "episodes"}, None)
+    if args.json:
+        atomic_write_json(Path(args.json), result)
+    return result
+
+
+def markdown(result: dict) -> str:
+    """A markdown table of the estimates."""
+    lines = [
+        "| event | reference (naive, N) | naive (n) | importance sampled (n) | covers reference | variance ratio |",
+        "|---|---|---|---|---|---|",
+    ]
+    for ev in EVENTS:
+        e = result["estimates"][ev]
+        r, nv, im = e["reference"], e["naive"], e["importance"]
+        ratio = e["variance_ratio_naive_over_importance"]
+        lines.append(
+            f"| {ev} | {r['rate']:.2%} [{r['ci95'][0]:.2%}, {r['ci95'][1]:.2%}] ({r['episodes']}) | "
+            f"{nv['rate']:.2%} [{nv['ci95'][0]:.2%}, {nv['ci95'][1]:.2%}] ({nv['episodes']}) | "
+            f"{im['rate']:.2%} [{im['ci95'][0]:.2%}, {im['ci95'][1]:.2%}] ({im['episodes']}) | "
+            f"{'yes' if e['importance_covers_reference'] else 'no'} | "
+            f"{'n/a' if ratio is None else f'{ratio:.2f}x'} |"
+        )
+    return "\n".join(lines)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--env", default="TAE-Stress-Merge-v0", help="TAE-Stress env id (default: %(default)s)")
+    p.add_argument("--shift", type=float, default=0.6, help="proposal tilt, sigma toward aggressive (%(default)s)")
+    p.add_argument(
+        "--tilted",
+        default="3",
+        help="background vehicles whose draws are tilted: k nearest the ego's spawn place, or 'all' (%(default)s)",
+    )
+    p.add_argument("--env-config", help="extra env config as JSON")
+    p.add_argument("--episodes", type=int, default=400, help="episodes of the IS run and the naive estimate")
+    p.add_argument("--reference-episodes", type=int, default=4000, help="episodes of the long naive run")
+    p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument("--workers", type=int, default=2, help="worker processes")
+    p.add_argument("--json", help="write the result (with the per-episode records) here")
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(p)
+    run(p.parse_args(argv), argv)
+
+
+if __name__ == "__main__":
+    main()
