@@ -4,11 +4,14 @@
 background-vs-background collisions, off-road vehicle-steps, and the KL divergence between the histogram of the TAE
 vehicles' realized time headways (steady following, 0-6 s) and TAE's log-normal prior over the same bins.
 
-``sweep``: the aggressiveness offsets -3 ... +1.5 over the same seeds: mean realized time headway, and the ego's
-risky (minimum distance < 0.5 m) and collision rates with Wilson 95% intervals.
+``sweep``: the aggressiveness offsets -3 ... +1.5 over the same seeds: controllability fidelity (the commanded
+mean time headway of the TAE vehicles against the realized one; with ``--intention``, the commanded lane changes
+against those done), and the ego's risky (minimum distance < 0.5 m) and collision rates with Wilson 95% intervals.
 
     python -m benchmarks.closed_loop realism --episodes 200 --json benchmarks/results/closed_loop_realism.json
     python -m benchmarks.closed_loop sweep --episodes 100 --json benchmarks/results/closed_loop_sweep.json
+    python -m benchmarks.closed_loop sweep --episodes 50 --intention left \
+        --json benchmarks/results/closed_loop_sweep_left.json
 """
 
 from __future__ import annotations
@@ -79,6 +82,9 @@ def run_episode(task: tuple[str, dict, int, dict]) -> dict:
     out["tae_designated_steps"] = env.metrics.tae_designated_steps
     out["background_steps"] = env.metrics.background_steps
     out["headway_sum"] = env.metrics.headway_sum
+    tae = [b for b in env.behaviors if b["controller"] == "tae"]
+    out["commanded_headway_s"] = float(np.mean([b["headway_s"] for b in tae])) if tae else float("nan")
+    out["commanded_lane_changes"] = sum(b["intention"] in ("left", "right") for b in tae)
     return out
 
 
@@ -170,7 +176,10 @@ def realism(args: argparse.Namespace) -> dict:
 def sweep(args: argparse.Namespace) -> dict:
     offsets = args.offsets
     seeds = range(args.seed, args.seed + args.episodes)
-    tasks = [(args.env, {"program": "sweep", "offset": off}, seed, {}) for off in offsets for seed in seeds]
+    spec = {"program": "sweep"}
+    if args.intention:
+        spec["intention"] = args.intention
+    tasks = [(args.env, {**spec, "offset": off}, seed, {}) for off in offsets for seed in seeds]
     t0 = time.perf_counter()
     eps = _run_all(tasks, args.workers, "sweep episodes")
     wall = time.perf_counter() - t0
@@ -189,6 +198,8 @@ def sweep(args: argparse.Namespace) -> dict:
                 "offset": off,
                 "episodes": n,
                 "mean_time_headway_s": mean_hw,
+                "commanded_mean_headway_s": float(np.nanmean([e["commanded_headway_s"] for e in group])),
+                "commanded_lane_changes_per_episode": float(np.mean([e["commanded_lane_changes"] for e in group])),
                 "headway_samples": samples,
                 "risky_rate": risky / n,
                 "risky_rate_ci95": wilson(risky, n),
@@ -206,6 +217,7 @@ def sweep(args: argparse.Namespace) -> dict:
     result = {
         **header("closed_loop", None),
         "mode": "sweep",
+        "intention": args.intention,
         "env": args.env,
         "ego": IDM_EGO,
         "seeds": [args.seed, args.seed + args.episodes - 1],
@@ -216,13 +228,18 @@ def sweep(args: argparse.Namespace) -> dict:
             "risky_rate_rises": bool(rises),
         },
     }
-    print("\n| offset (sigma) | mean headway (s) | risky rate [95% CI] | collision [95% CI] | at fault | bg coll |")
-    print("|---|---|---|---|---|---|")
+    print(
+        "\n| offset (sigma) | commanded headway (s) | realized headway (s) | commanded / done lane changes | "
+        "risky rate [95% CI] | collision [95% CI] | at fault | bg coll |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         rl, rh = r["risky_rate_ci95"]
         cl, ch = r["collision_rate_ci95"]
         print(
-            f"| {r['offset']:+.1f} | {r['mean_time_headway_s']:.3f} | {r['risky_rate']:.1%} [{rl:.1%}, {rh:.1%}] | "
+            f"| {r['offset']:+.1f} | {r['commanded_mean_headway_s']:.2f} | {r['mean_time_headway_s']:.3f} | "
+            f"{r['commanded_lane_changes_per_episode']:.1f} / {r['lane_changes_per_episode']:.1f} | "
+            f"{r['risky_rate']:.1%} [{rl:.1%}, {rh:.1%}] | "
             f"{r['collision_rate']:.1%} [{cl:.1%}, {ch:.1%}] | {r['at_fault_rate']:.1%} | "
             f"{r['background_collision_episode_rate']:.1%} |"
         )
@@ -241,6 +258,11 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--json", help="write the result here")
         if name == "sweep":
             p.add_argument("--offsets", type=float, nargs="+", default=list(OFFSETS))
+            p.add_argument(
+                "--intention",
+                choices=["keep", "left", "right"],
+                help="also force this intention on every TAE vehicle (commanded versus done lane changes)",
+            )
     args = parser.parse_args(argv)
     result = realism(args) if args.mode == "realism" else sweep(args)
     publish(result, args.json)
