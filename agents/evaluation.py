@@ -63,6 +63,16 @@ def _episode_metrics_plain(env, info: dict, frames: dict) -> dict:
     }
 
 
+def _behavior_fields(behaviors: list[dict] | None) -> dict:
+    """Summary of the reset's behaviors: TAE vehicles, their mean aggressiveness (sigma), forced lane changes."""
+    tae = [b for b in behaviors or [] if b.get("controller") == "tae"]
+    return {
+        "tae_vehicles": len(tae),
+        "mean_aggressiveness": float(np.mean([b["aggressiveness"] for b in tae])) if tae else None,
+        "forced_lane_changes": sum(b.get("intention") in ("left", "right") for b in tae),
+    }
+
+
 _CACHE: dict = {}
 
 
@@ -73,7 +83,13 @@ def _init_worker() -> None:
 
 
 def run_episode(task: tuple[AgentEvalConfig, int]) -> dict:
-    """One episode of ``config`` with ``seed``; returns the per-episode record."""
+    """One episode of ``config`` with ``seed``; returns the per-episode record.
+
+    Every record has the rate and mean keys, ``seed`` and ``steps``; TAE-Stress records also have
+    ``collision_type``, ``min_distance``, ``min_ttc``, ``background_collisions``, ``mean_time_headway`` (s, None
+    without steady-following samples), and from the reset's behaviors ``tae_vehicles``, ``mean_aggressiveness``
+    (sigma) and ``forced_lane_changes`` (TAE vehicles starting with a commanded lane change).
+    """
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers highway-env's ids)
 
@@ -93,6 +109,7 @@ def run_episode(task: tuple[AgentEvalConfig, int]) -> dict:
     env, policy = _CACHE[key]
     options = {"behavior": cfg.behavior} if cfg.behavior is not None else None
     obs, info = env.reset(seed=seed, options=options)
+    behaviors = info.get("behaviors")
     policy.reset(env)
     frames = {"steps": 0, "speed_sum": 0.0, "distance": 0.0}
     base = env.unwrapped
@@ -107,6 +124,10 @@ def run_episode(task: tuple[AgentEvalConfig, int]) -> dict:
     if "episode_metrics" in info:
         m = info["episode_metrics"]
         rec = {k: m[k] for k in (*RATE_KEYS, *MEAN_KEYS, "collision_type", "min_distance", "min_ttc")}
+        rec["background_collisions"] = int(m["background_collisions"])
+        headway = m["mean_time_headway"]
+        rec["mean_time_headway"] = float(headway) if math.isfinite(headway) else None
+        rec.update(_behavior_fields(behaviors))
     else:
         rec = _episode_metrics_plain(env, info, frames)
     rec["seed"] = seed
