@@ -145,6 +145,7 @@ def realism(args: argparse.Namespace) -> dict:
         "background_collision_episodes": bg_eps,
         "background_collision_episode_rate": bg_eps / len(eps),
         "background_collision_episode_rate_ci95": wilson(bg_eps, len(eps)),
+        "background_collision_seeds": [e["seed"] for e in eps if e["background_collisions"] > 0],
         "offroad_vehicle_step_share": offroad,
         "lane_changes_per_episode": float(np.mean([e["lane_changes_done"] for e in eps])),
         "ego_collision_rate": float(np.mean([e["collision"] for e in eps])),

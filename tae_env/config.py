@@ -18,13 +18,14 @@ INTENTIONS = ("keep", "left", "right")
 #: Observation features the fast Kinematics builder supports.
 KINEMATIC_FEATURES = ("presence", "x", "y", "vx", "vy", "heading", "cos_h", "sin_h")
 
-#: Lane-change gap acceptance: share of the driver's time headway, smallest bumper gap (m), projection (s).
+#: Lane-change gap acceptance: share of the driver's time headway, smallest bumper gap (m), reaction (s), the braking
+#: (m/s^2) a median driver imposes at most and its exponent in tau_median / tau (see the env docstring).
 DEFAULT_GAP_ACCEPTANCE: dict[str, float] = {
     "fraction": 0.3,
     "min_gap_m": 4.0,
-    "horizon_s": 3.0,
-    "imposed_decel_mps2": 0.0,
-    "decel_exponent": 2.0,
+    "horizon_s": 1.0,
+    "imposed_decel_mps2": 1.0,
+    "decel_exponent": 4.0,
 }
 
 DEFAULT_BEHAVIOR: dict[str, Any] = {

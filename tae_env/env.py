@@ -570,6 +570,13 @@ class _TAEStress:
         pending = rows[(self.intention[rows] > 0) & ~self.lane_change_active[rows]]
         if len(pending):
             self.lane_change_active[pending[self._gaps_accepted(pending)]] = True
+        # a change still short of the lane boundary whose gap has closed is given up (the driver steers back and
+        # waits for another gap)
+        under_way = rows[
+            self.lane_change_active[rows] & (np.abs(self.lane_centre_y[rows] - self.intention_start_y[rows]) < 0.5)
+        ]
+        if len(under_way):
+            self.lane_change_active[under_way[~self._gaps_accepted(under_way)]] = False
         commanded = self.intention[rows]
         # free rows and changes still waiting for their gap decode as keep
         model_intention = np.where(((commanded > 0) & ~self.lane_change_active[rows]) | (commanded < 0), 0, commanded)
@@ -680,6 +687,7 @@ class _TAEStress:
             self._step_background(dt)
             s.x[0], s.y[0] = ego.position
             s.heading[0], s.speed[0] = ego.heading, ego.speed
+            s.accel[0] = float(ego.action.get("acceleration", 0.0)) if isinstance(ego.action, dict) else 0.0
             self.frame += 1
             self._update_lanes()
             if self.frame % history_every == 0:
@@ -709,7 +717,8 @@ class _TAEStress:
                 pick = np.searchsorted(self.profile_rows, tracked)
                 self.profile_rows, self.profiles = tracked, {k: v[pick] for k, v in self.profiles.items()}
             s.accel[tracked], s.steering[tracked] = traffic.track_plans(s, tracked, t, self.profiles)
-            need = traffic.required_deceleration(s, lead, gap)[tracked]
+            applied = np.where(s.crashed, -s.speed, np.clip(s.accel, -traffic.MAX_BRAKE_MPS2, traffic.MAX_ACCEL_MPS2))
+            need = traffic.required_deceleration(s, lead, gap, lead_accel=applied)[tracked]
             brake = need > EMERGENCY_DECEL_MPS2
             if brake.any():
                 rows = tracked[brake]
@@ -967,12 +976,13 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
     "intention"}, ...] (fixed, nearest to the ego first), "affected": "all" | k, "shift": sigma (sample)}``;
     override per episode with ``reset(options={"behavior": ...})``), checkpoint, replan_interval, idm_share,
     ego_vehicle_type, ego_spawn_fraction, collision_penalty, risky_distance (0.5 m), gap_acceptance
-    (``{"fraction": 0.3, "min_gap_m": 4.0, "horizon_s": 3.0, "imposed_decel_mps2": 0.0, "decel_exponent": 2.0}``:
-    lane changes wait for bumper gaps of at least ``max(min_gap_m, fraction * tau * v)`` projected over
-    ``horizon_s``; lower values give bolder cut-ins; with ``imposed_decel_mps2`` b > 0 the gaps are taken as they
-    are and the new follower, closing for ``horizon_s`` before it brakes, may be asked to brake up to
-    ``b * (tau_median / tau) ** decel_exponent``, so aggressive drivers force harder braking), show_plans,
-    torch_threads. Unknown keys and bad values raise ``ValueError``.
+    (``{"fraction": 0.3, "min_gap_m": 4.0, "horizon_s": 1.0, "imposed_decel_mps2": 1.0, "decel_exponent": 4.0}``:
+    a lane change waits for front and rear bumper gaps of at least ``max(min_gap_m, fraction * tau * v)`` in which
+    neither the new follower nor the changer itself, closing for ``horizon_s`` seconds before braking, has to brake
+    harder than ``imposed_decel_mps2 * (tau_median / tau) ** decel_exponent`` m/s^2 (MOBIL's safety criterion, bolder
+    for aggressive drivers: 1 m/s^2 at the median headway, 5.8 at 0.645 times it); a change whose gap closes before it
+    reaches the lane boundary is given up; ``imposed_decel_mps2 = 0`` uses the gaps projected over ``horizon_s``
+    at the present speeds instead), show_plans, torch_threads. Unknown keys and bad values raise ``ValueError``.
 
     Programs: ``sample`` draws each vehicle's aggressiveness from the prior and its intention from the training
     data's class frequencies (with ``shift`` s, the background draws come from N(-s, 1) instead of the prior

@@ -132,14 +132,30 @@ def idm_acceleration(s: TrafficState, lead: np.ndarray, gap: np.ndarray) -> np.n
     return free - inter
 
 
-def required_deceleration(s: TrafficState, lead: np.ndarray, gap: np.ndarray, margin_m: float = 2.0) -> np.ndarray:
+def required_deceleration(
+    s: TrafficState, lead: np.ndarray, gap: np.ndarray, margin_m: float = 2.0, lead_accel: np.ndarray | None = None
+) -> np.ndarray:
     """[N] constant deceleration (m/s^2, >= 0) that stops the closing on each row's leader ``margin_m`` short of it:
-    ``dv^2 / (2 (gap - margin))`` for closing speed dv > 0, else 0."""
-    dv = np.where(lead >= 0, s.speed - s.speed[lead.clip(0)], 0.0)
-    room = np.where(lead >= 0, gap, np.inf) - margin_m
+    ``dv^2 / (2 (gap - margin))`` for closing speed dv > 0, else 0.
+
+    With ``lead_accel`` [N] (each row's acceleration, m/s^2), a leader braking at b > 0.5 m/s^2 is assumed to
+    brake to a stop: the follower also needs ``v^2 / (2 (gap - margin + v_lead^2 / (2 b)))`` to stop behind it.
+    """
+    has = lead >= 0
+    v_lead = s.speed[lead.clip(0)]
+    dv = np.where(has, s.speed - v_lead, 0.0)
+    room = np.where(has, gap, np.inf) - margin_m
     need = dv * dv / (2.0 * np.maximum(room, 0.05))
     need = np.where(room <= 0.0, MAX_BRAKE_MPS2, need)  # inside the margin and still closing: full braking
-    return np.where(dv > 0, need, 0.0)
+    need = np.where(dv > 0, need, 0.0)
+    if lead_accel is not None:
+        b = np.where(has, -lead_accel[lead.clip(0)], 0.0)
+        braking = has & (b > 0.5)
+        if braking.any():
+            stop_room = room + v_lead * v_lead / (2.0 * np.maximum(b, 0.5))
+            stop = s.speed * s.speed / (2.0 * np.maximum(stop_room, 0.05))
+            need = np.where(braking, np.maximum(need, stop), need)
+    return need
 
 
 def steering_for_yaw_rate(yaw_rate: np.ndarray, speed: np.ndarray, length: np.ndarray) -> np.ndarray:

@@ -288,3 +288,42 @@ def test_traced_encoder_matches_eager():
     np.testing.assert_allclose(traced["x"].numpy(), eager["x"].numpy(), atol=1e-5)
     np.testing.assert_allclose(traced["u"], eager["u"], atol=1e-5)
     np.testing.assert_allclose(traced["intention_probs"], eager["intention_probs"], atol=1e-5)
+
+
+def test_emergency_braking_sees_a_braking_leader():
+    """A follower at the leader's speed needs no braking while the leader cruises, but does when it brakes hard."""
+    from tae_env.traffic import TrafficState, required_deceleration
+
+    s = TrafficState(2)
+    s.speed[:] = 25.0
+    lead, gap = np.array([1, -1]), np.array([15.0, np.inf])
+    assert required_deceleration(s, lead, gap)[0] == 0.0
+    braking = np.array([0.0, -8.0])
+    need = required_deceleration(s, lead, gap, lead_accel=braking)[0]
+    # stop behind a leader stopping from 25 m/s at 8 m/s^2, 2 m short of it: 625 / (2 (13 + 39.06)) = 6.0 m/s^2
+    assert need == pytest.approx(625.0 / (2.0 * (13.0 + 625.0 / 16.0)))
+
+
+def test_gap_acceptance_is_bolder_for_aggressive_drivers():
+    """The same closing gap is taken by an aggressive driver and refused by a median one (and by the projected
+    rule, which ignores the driver)."""
+    env = make("TAE-Stress-v0", vehicles_count=3, lanes_count=2, idm_share=0.0)
+    env.reset(seed=0)
+    base = env.unwrapped
+    s = base.state
+    rows = base.bg_rows[:2]
+    changer, rear = int(rows[0]), int(rows[1])
+    s.x[0], s.y[0] = 5.0, 0.0  # the ego, far behind in the left lane
+    s.x[changer], s.y[changer], s.speed[changer] = 400.0, 0.0, 20.0
+    s.x[rear], s.y[rear], s.speed[rear] = 400.0 - s.length[changer] - 12.0, 4.0, 26.0  # 12 m behind, 6 m/s faster
+    for r in base.bg_rows[2:]:
+        s.x[r] = 900.0
+    base.intention_start_y[changer], base.intention_dir_y[changer] = 0.0, 1.0
+    cases = {}
+    for name, u in (("aggressive", -3.0), ("median", 0.0)):
+        base.u_fixed[changer] = u
+        cases[name] = bool(base._gaps_accepted(np.array([changer]))[0])
+    assert cases == {"aggressive": True, "median": False}
+    base.config["gap_acceptance"] = {**base.config["gap_acceptance"], "imposed_decel_mps2": 0.0, "horizon_s": 3.0}
+    base.u_fixed[changer] = -3.0
+    assert not base._gaps_accepted(np.array([changer]))[0]
