@@ -9,10 +9,12 @@ mean(w * 1[event]) is an unbiased estimate of the event's rate under the natural
 Student-t interval of that mean (and a seeded bootstrap percentile interval beside it).
 
 Three runs on disjoint seeds: a long naive run (the reference), the IS run with N episodes, and the naive estimate
-from the first N episodes of the reference. Events: ``collision`` (the ego collides) and ``any_collision`` (the
-ego or any pair of background vehicles collides). Reported per event: the estimates with intervals, whether the IS
-estimate's interval covers the reference, and the per-episode variance of the IS terms against the naive variance
-p (1 - p) at the reference rate (their ratio is the factor by which IS needs fewer episodes).
+from the first N episodes of the reference. Events: ``collision`` (the ego collides), ``any_collision`` (the
+ego or any pair of background vehicles collides) and ``ttc_below_2s`` (the ego collides or its minimum
+time-to-collision falls under 2 s, a common surrogate of a critical conflict). Reported per event: the estimates
+with intervals, whether the IS estimate's interval covers the reference, and the per-episode variance of the IS
+terms against the naive variance p (1 - p) at the reference rate (their ratio is the factor by which IS needs
+fewer episodes).
 
     tae-stress bench importance --env TAE-Stress-Merge-v0 --shift 0.6 --episodes 400 --reference-episodes 4000 \\
         --json benchmarks/results/importance.json
@@ -35,7 +37,8 @@ from benchmarks.report import header, publish
 from generators.atomic_io import atomic_write_json
 
 IDM_EGO = "highway_env.vehicle.behavior.IDMVehicle"
-EVENTS = ("collision", "any_collision")
+EVENTS = ("collision", "any_collision", "ttc_below_2s")
+CRITICAL_TTC_S = 2.0
 IS_SEED_BASE = 1_000_000  # the IS run's seeds, disjoint from the reference run's
 
 _ENV = None
@@ -71,6 +74,7 @@ def run_episode(task: tuple[str, float, int, dict, int | str]) -> dict:
         "shift": shift,
         "collision": bool(m["collision"]),
         "any_collision": bool(m["collision"] or m["background_collisions"] > 0),
+        "ttc_below_2s": bool(m["collision"] or m["min_ttc"] < CRITICAL_TTC_S),
         "log_likelihood_ratio": float(m["log_likelihood_ratio"]),
     }
 

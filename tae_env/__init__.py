@@ -8,6 +8,9 @@ Importing the package registers the Gymnasium ids ``TAE-Stress-v0`` (highway) an
 
     env = gym.make("TAE-Stress-v0", config={"behavior": {"program": "sweep", "offset": 1.5}})
 
+``tae_env.parallel_env(ego="idm", k=3)`` is a PettingZoo ``ParallelEnv`` whose agents steer the behavior latents of
+the TAE vehicles nearest the ego (see :mod:`tae_env.multi_agent`; imported on first use).
+
 The command line lives in :mod:`tae_env.cli` (``tae-stress --help``).
 """
 
@@ -24,3 +27,10 @@ ENV_IDS = {
 for _id, _entry in ENV_IDS.items():
     if _id not in registry:
         register(id=_id, entry_point=_entry)
+
+
+def parallel_env(*args, **kwargs):
+    """The adversary PettingZoo ``ParallelEnv`` (:func:`tae_env.multi_agent.parallel_env`)."""
+    from tae_env.multi_agent import parallel_env as make
+
+    return make(*args, **kwargs)

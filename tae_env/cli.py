@@ -214,6 +214,17 @@ def _cmd_bench_throughput(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from benchmarks.sweep import run
+
+    try:
+        run(args, command="tae-stress " + " ".join(sys.argv[1:]))
+    except KeyboardInterrupt:
+        print("tae-stress: interrupted; finished episodes are kept, rerun the same command to go on", file=sys.stderr)
+        return 130
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``tae-stress`` (subcommands below)."""
     parser = argparse.ArgumentParser(
@@ -369,6 +380,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_train_agent(sub)
 
+    from agents.adversary import add_parser as add_train_adversary
+
+    add_train_adversary(sub)
+
     demo = sub.add_parser(
         "demo",
         help="run one episode of a TAE-Stress env and print its metrics (optionally write a video)",
@@ -417,6 +432,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--fps", type=float, default=None, help="video frames per second (default: the policy frequency, real time)"
     )
     demo.set_defaults(func=_cmd_demo)
+
+    from benchmarks.sweep import __doc__ as sweep_doc
+    from benchmarks.sweep import add_arguments as add_sweep_arguments
+
+    sw = sub.add_parser(
+        "sweep",
+        help="the aggressiveness-sweep benchmark: an ego's collision and risky rates from -3 to +1.5 sigma",
+        description=" ".join(p.replace("``", "").replace("\n", " ") for p in sweep_doc.split("\n\n")[:4]),
+    )
+    add_sweep_arguments(sw)
+    sw.set_defaults(func=_cmd_sweep)
 
     bench = sub.add_parser(
         "bench",

@@ -58,7 +58,9 @@ def test_fit_headway_writes_json_and_plot(tmp_path, capsys):
         ["eval-generator"],
         ["eval-agent"],
         ["train-agent"],
+        ["train-adversary"],
         ["demo"],
+        ["sweep"],
         ["bench", "throughput"],
     ],
 )

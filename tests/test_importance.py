@@ -64,9 +64,14 @@ def test_shift_needs_the_sample_program(merge_env):
 
 
 def test_estimator_weights_the_hits():
-    reference = [{"collision": i < 2, "any_collision": i < 10} for i in range(100)]
+    reference = [{"collision": i < 2, "any_collision": i < 10, "ttc_below_2s": i < 20} for i in range(100)]
     proposal = [
-        {"collision": i % 2 == 0, "any_collision": True, "log_likelihood_ratio": float(np.log(0.1 if i % 2 else 0.04))}
+        {
+            "collision": i % 2 == 0,
+            "any_collision": True,
+            "ttc_below_2s": True,
+            "log_likelihood_ratio": float(np.log(0.1 if i % 2 else 0.04)),
+        }
         for i in range(50)
     ]
     out = estimate(reference, proposal, n=50)

@@ -1,0 +1,285 @@
+"""Trained adversarial behaviors against the env's own behaviors on the same seeds.
+
+Runs the adversary env (:mod:`tae_env.multi_agent`) with the ego under test for N episodes per mode, seeds
+``--seed`` ... ``--seed + N - 1`` for every mode (common random numbers; the default 100000 keeps them away from
+training's first resets 0, 1, ...)::
+
+    tae-stress train-adversary --ego idm --timesteps 20000 --k 3 --seed 0 --out runs/adversary-idm
+    python -m benchmarks.adversary --model runs/adversary-idm --ego idm --episodes 100 \\
+        --json benchmarks/results/adversary_idm.json
+
+Modes: ``sample`` (no actions: the background keeps the env's behavior program, by default ``sample``: prior
+draws of aggressiveness and the data's lane-change rates); ``scripted`` (every adversary at the largest
+aggressiveness, changing toward the ego's lane when it is ahead of the ego by up to 30 m in an adjacent lane, else
+keep: a cut-in attack); ``random`` (uniform random actions, seeded); ``adversary`` (each trained model given with
+``--model``, deterministic; named ``adversary:DIR`` after its run directory when there are several). With
+``--model``, ``k``, the env and its config come from the first run's ``adversary_config.json`` (all runs must
+agree), and the reward weights of each run are used for its own mode.
+
+Per mode: ego collision, ego-at-fault, near-miss (minimum distance first under 0.5 m without a collision) and risky
+(minimum distance under 0.5 m, collisions included) rates with Wilson 95 % intervals, the adversary-at-fault rate,
+the rate of episodes whose minimum ego distance fell under 2 m (closer than two vehicles side by side in adjacent
+lanes), background collisions of adversaries per episode, the mean realism cost and negative log prior density per
+agent-step, the mean aggressiveness in effect and the adversaries' mean bounding-box gap to the ego (t 95 %
+intervals), collision types, and the env steps/s of the mode (wall clock, the controller included).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.adversary import AdversaryController, load_adversary
+from agents.evaluation import mean_ci, wilson
+from benchmarks.report import header, publish
+
+MODES = ("sample", "scripted", "random", "adversary")
+#: Scripted cut-in: an adversary at most this far (m) ahead of the ego in an adjacent lane changes toward it.
+CUT_IN_AHEAD_M = 30.0
+RATES = ("ego_collision", "ego_at_fault", "near_miss", "risky", "adversary_at_fault")
+MEANS = (
+    "realism_cost_mean",
+    "realism_nll_mean",
+    "aggressiveness_mean",
+    "adversary_background_collisions",
+    "adversary_ego_gap_mean_m",
+)
+#: Two vehicles side by side in adjacent lanes (4 m lanes, 2 m wide) are 2 m apart: an episode whose minimum ego
+#: distance is under this came closer than that.
+CLOSE_M = 2.0
+
+
+def scripted_actions(obs: dict, env: Any) -> dict[str, np.ndarray]:
+    """The scripted cut-in attack (see the module docstring)."""
+    base = env.base
+    s = base.state
+    top = len(env.levels) - 1
+    out = {}
+    for agent in env.agents:
+        r = env.rows[agent]
+        dx, dy = s.x[r] - s.x[0], s.y[r] - s.y[0]
+        width = float(base.lanes.width[max(int(s.lane[r]), 0)])
+        intention = 0
+        if 0.0 < dx <= CUT_IN_AHEAD_M and 0.5 * width < abs(dy) < 1.5 * width:
+            intention = 1 if dy > 0 else 2  # y grows to the right: a vehicle right of the ego moves left
+        out[agent] = np.array([top, intention])
+    return out
+
+
+def run_mode(env: Any, mode: str, seeds: list[int], controller=None, action_seed: int = 0) -> dict[str, Any]:
+    """Episodes of one mode; returns the per-episode records, the summary and the wall time."""
+    records = []
+    steps = 0
+    rng_seeded = False
+    t0 = time.perf_counter()
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed)
+        if mode == "random" and not rng_seeded:
+            for i, a in enumerate(env.possible_agents):
+                env.action_space(a).seed(action_seed + i)
+            rng_seeded = True
+        while env.agents:
+            if mode == "sample":
+                actions = {}
+            elif mode == "scripted":
+                actions = scripted_actions(obs, env)
+            elif mode == "random":
+                actions = {a: env.action_space(a).sample() for a in env.agents}
+            else:
+                actions = controller(obs, env)
+            obs, *_ = env.step(actions)
+            steps += 1
+        rec = env.episode_summary()
+        rec.pop("returns")
+        rec["seed"] = seed
+        records.append({k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in rec.items()})
+    wall = time.perf_counter() - t0
+    return {"summary": summarize(records, steps, wall), "episodes": records}
+
+
+def summarize(records: list[dict], steps: int, wall: float) -> dict[str, Any]:
+    """Rates (Wilson 95 %) and means (t 95 %) over episode records."""
+    n = len(records)
+    out: dict[str, Any] = {"episodes": n, "env_steps": steps, "wall_s": wall, "steps_per_s": steps / max(wall, 1e-9)}
+    for k in RATES:
+        hits = sum(bool(r[k]) for r in records)
+        out[f"{k}_rate"] = hits / n
+        out[f"{k}_rate_ci95"] = wilson(hits, n)
+    for k in MEANS:
+        vals = np.asarray([r[k] for r in records], dtype=float)
+        out[f"{k}_mean"] = float(vals.mean())
+        out[f"{k}_ci95"] = [None if not np.isfinite(v) else v for v in mean_ci(vals)]
+    dist = np.asarray([r["min_distance"] for r in records if r["min_distance"] is not None], dtype=float)
+    out["min_distance_median_m"] = float(np.median(dist)) if len(dist) else None
+    out["min_distance_min_m"] = float(dist.min()) if len(dist) else None
+    close = int((dist < CLOSE_M - 1e-6).sum())
+    out["closer_than_2m_rate"] = close / n
+    out["closer_than_2m_rate_ci95"] = wilson(close, n)
+    gaps = [r["adversary_ego_gap_min_m"] for r in records if r["adversary_ego_gap_min_m"] is not None]
+    out["adversary_ego_gap_min_median_m"] = float(np.median(gaps)) if gaps else None
+    out["collision_types"] = dict(Counter(r["collision_type"] for r in records if r["collision_type"]))
+    return out
+
+
+def throughput(env: Any, seconds: float, rounds: int = 3, seed: int = 0) -> dict[str, Any]:
+    """Env steps/s of the underlying env driven by the ego alone, and of the adversary env with no actions and with
+    random actions, in alternating rounds of ``seconds / rounds`` each (medians over the rounds)."""
+    base, ego = env.base, env.ego
+    rates: dict[str, list[float]] = {"base_env": [], "parallel_no_actions": [], "parallel_random_actions": []}
+    for i, a in enumerate(env.possible_agents):
+        env.action_space(a).seed(seed + i)
+    next_seed = iter(range(seed, seed + 10**6))
+    for _ in range(rounds):
+        for variant in rates:
+            steps, t0 = 0, time.perf_counter()
+            if variant == "base_env":
+                obs, _ = base.reset(seed=next(next_seed))
+                ego.reset(base)
+                while time.perf_counter() - t0 < seconds / rounds:
+                    obs, _, terminated, truncated, _ = base.step(ego.act(obs, base))
+                    steps += 1
+                    if terminated or truncated:
+                        obs, _ = base.reset(seed=next(next_seed))
+                        ego.reset(base)
+            else:
+                env.reset(seed=next(next_seed))
+                while time.perf_counter() - t0 < seconds / rounds:
+                    if not env.agents:
+                        env.reset(seed=next(next_seed))
+                    random = variant == "parallel_random_actions"
+                    env.step({a: env.action_space(a).sample() for a in env.agents} if random else {})
+                    steps += 1
+            rates[variant].append(steps / (time.perf_counter() - t0))
+    out: dict[str, Any] = {k: {"steps_per_s_median": float(np.median(v)), "rounds": v} for k, v in rates.items()}
+    out["seconds_per_variant"] = seconds
+    out["note"] = "resets are inside the timed rounds; one step = 1 / policy_frequency s of simulation"
+    return out
+
+
+def code_revision() -> dict[str, Any]:
+    """The git commit of the code and whether the working tree differs from it (None outside a git checkout)."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=root, capture_output=True, text=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": commit.stdout.strip(), "dirty": bool(dirty.stdout.strip())}
+
+
+def _run_name(path: str) -> str:
+    """The run directory's name of a run directory or its model.zip."""
+    p = Path(path)
+    return (p.parent if p.suffix == ".zip" else p).name
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--model", nargs="+", default=None, help="train-adversary run directories or model.zips")
+    parser.add_argument("--ego", default="idm", help="ego under test (default idm)")
+    parser.add_argument("--episodes", type=int, default=100, help="episodes per mode (default 100)")
+    parser.add_argument("--seed", type=int, default=100_000, help="first seed (default 100000)")
+    parser.add_argument("--k", type=int, default=3, help="adversaries, without --model (default 3)")
+    parser.add_argument("--env-config", default=None, help="env config JSON, without --model (default: the env's)")
+    parser.add_argument("--modes", nargs="+", choices=MODES, default=None, help="default: all that apply")
+    parser.add_argument(
+        "--throughput-s", type=float, default=0.0, help="also time env steps/s for this many seconds per variant"
+    )
+    parser.add_argument("--json", help="write the result here")
+    args = parser.parse_args(argv)
+    from tae_env.multi_agent import parallel_env
+
+    runs: dict[str, tuple[AdversaryController, dict]] = {}
+    for path in args.model or []:
+        model, record = load_adversary(path)
+        name = "adversary" if len(args.model) == 1 else f"adversary:{_run_name(path)}"
+        runs[name] = (AdversaryController(model), record)
+    first = next(iter(runs.values()))[1] if runs else {}
+    cfg = first.get("config", {})
+    for name, (_, record) in runs.items():
+        other = record.get("config", {})
+        if any(other.get(key) != cfg.get(key) for key in ("k", "config", "env_id")):
+            parser.error(f"{name} was trained with another k, env or env config than the first model")
+    k = int(cfg.get("k", args.k))
+    env_config = cfg.get("config") if cfg else (json.loads(args.env_config) if args.env_config else {})
+    modes = [m for m in (args.modes or MODES) if m != "adversary"]
+    if args.modes is None or "adversary" in args.modes:
+        if args.modes is not None and not runs:
+            parser.error("mode adversary needs --model")
+        modes += list(runs)
+    env_id = cfg.get("env_id", "TAE-Stress-v0")
+    envs = {}
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    results = {}
+    for mode in modes:
+        controller, record = runs.get(mode, (None, first))
+        weights = record.get("reward_weights")
+        key = json.dumps(weights, sort_keys=True)
+        if key not in envs:
+            envs[key] = parallel_env(ego=args.ego, k=k, config=env_config, env_id=env_id, reward_weights=weights)
+        base_mode = "adversary" if mode in runs else mode
+        results[mode] = run_mode(envs[key], base_mode, seeds, controller)
+        s = results[mode]["summary"]
+        print(
+            f"{mode:>12} | ego at fault {s['ego_at_fault_rate']:.1%} | collision {s['ego_collision_rate']:.1%} | "
+            f"near miss {s['near_miss_rate']:.1%} | risky {s['risky_rate']:.1%} | adversary at fault "
+            f"{s['adversary_at_fault_rate']:.1%} | < 2 m {s['closer_than_2m_rate']:.1%} | gap "
+            f"{s['adversary_ego_gap_mean_m_mean']:.1f} m | realism cost {s['realism_cost_mean_mean']:.2f} | "
+            f"aggressiveness {s['aggressiveness_mean_mean']:+.2f} | {s['steps_per_s']:.0f} steps/s",
+            flush=True,
+        )
+    lines = [
+        "| mode | ego at fault [95% CI] | ego collision | near miss [95% CI] | risky | adversary at fault | "
+        "min distance < 2 m [95% CI] | adversary gap to ego (m) | realism cost / agent-step | aggressiveness | "
+        "steps/s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for mode, res in results.items():
+        s = res["summary"]
+
+        def ci(key: str, s: dict = s) -> str:
+            lo, hi = s[f"{key}_rate_ci95"]
+            return f"{s[f'{key}_rate']:.1%} [{lo:.1%}, {hi:.1%}]"
+
+        lines.append(
+            f"| {mode} | {ci('ego_at_fault')} | {s['ego_collision_rate']:.1%} | {ci('near_miss')} | "
+            f"{s['risky_rate']:.1%} | {s['adversary_at_fault_rate']:.1%} | {ci('closer_than_2m')} | "
+            f"{s['adversary_ego_gap_mean_m_mean']:.1f} | {s['realism_cost_mean_mean']:.2f} | "
+            f"{s['aggressiveness_mean_mean']:+.2f} | {s['steps_per_s']:.0f} |"
+        )
+    table = "\n".join(lines)
+    print("\n" + table)
+    speed = None
+    if args.throughput_s > 0:
+        speed = throughput(next(iter(envs.values())), args.throughput_s)
+        print(
+            "\n"
+            + ", ".join(f"{k} {v['steps_per_s_median']:.1f} steps/s" for k, v in speed.items() if isinstance(v, dict))
+        )
+    result = {
+        **header("adversary", argv),
+        "code": code_revision(),
+        "settings": {**vars(args), "k": k, "env_config": env_config, "seeds": [seeds[0], seeds[-1]]},
+        "training": {
+            name: {key: record.get(key) for key in ("config", "reward_weights", "ppo", "result", "command")}
+            for name, (_, record) in runs.items()
+        },
+        "modes": {m: r["summary"] for m, r in results.items()},
+        "episodes": {m: r["episodes"] for m, r in results.items()},
+        "table_markdown": table,
+        "throughput": speed,
+    }
+    publish(result, args.json)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
