@@ -205,6 +205,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_importance(args: argparse.Namespace) -> int:
+    from benchmarks.importance import run
+
+    run(args, command="tae-stress " + " ".join(sys.argv[1:]))
+    return 0
+
+
 def _cmd_bench_throughput(args: argparse.Namespace) -> int:
     from benchmarks.throughput import run
 
@@ -462,6 +469,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_throughput_arguments(tp)
     tp.set_defaults(func=_cmd_bench_throughput)
+
+    from benchmarks.importance import __doc__ as importance_doc
+    from benchmarks.importance import add_arguments as add_importance_arguments
+
+    imp = bsub.add_parser(
+        "importance",
+        help="importance-sampled naturalistic collision rate against naive Monte Carlo",
+        description=" ".join(p.replace("``", "").replace("\n", " ") for p in importance_doc.split("\n\n")[:3]),
+    )
+    add_importance_arguments(imp)
+    imp.set_defaults(func=_cmd_bench_importance)
     return parser
 
 

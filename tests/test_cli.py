@@ -62,6 +62,7 @@ def test_fit_headway_writes_json_and_plot(tmp_path, capsys):
         ["demo"],
         ["sweep"],
         ["bench", "throughput"],
+        ["bench", "importance"],
     ],
 )
 def test_every_help_page_renders(command, capsys):

@@ -81,3 +81,30 @@ def test_estimator_weights_the_hits():
     assert out["any_collision"]["importance"]["rate"] == pytest.approx(0.5 * 0.04 + 0.5 * 0.1)
     assert out["collision"]["importance_covers_reference"]
     assert out["collision"]["variance_ratio_naive_over_importance"] > 1.0
+
+
+def test_bench_importance_end_to_end(tmp_path):
+    """The command runs both estimates over disjoint seeds and writes every episode record."""
+    import json
+
+    from tae_env.cli import main
+
+    out = tmp_path / "is.json"
+    argv = ["bench", "importance", "--episodes", "2", "--reference-episodes", "3", "--workers", "1"]
+    argv += ["--shift", "1.0", "--tilted", "2", "--env-config", '{"duration": 2}', "--json", str(out)]
+    assert main(argv) == 0
+    result = json.loads(out.read_text())
+    ref, prop = result["episodes"]["reference"], result["episodes"]["importance"]
+    assert [r["seed"] for r in ref] == [0, 1, 2] and all(r["log_likelihood_ratio"] == 0.0 for r in ref)
+    assert len(prop) == 2 and not {r["seed"] for r in prop} & {r["seed"] for r in ref}
+    assert all(r["log_likelihood_ratio"] != 0.0 for r in prop)
+    assert set(result["estimates"]) == {"weights", "collision", "any_collision", "ttc_below_2s"}
+
+
+def test_bench_importance_rejects_bad_arguments(capsys):
+    from tae_env.cli import main
+
+    assert main(["bench", "importance", "--episodes", "5", "--reference-episodes", "2"]) == 2
+    assert "--reference-episodes >= --episodes" in capsys.readouterr().err
+    assert main(["bench", "importance", "--shift", "0"]) == 2
+    assert "--shift must be > 0" in capsys.readouterr().err
