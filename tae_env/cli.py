@@ -212,6 +212,13 @@ def _cmd_bench_importance(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_diversity(args: argparse.Namespace) -> int:
+    from benchmarks.diversity import run
+
+    run(args, command="tae-stress " + " ".join(sys.argv[1:]))
+    return 0
+
+
 def _cmd_bench_throughput(args: argparse.Namespace) -> int:
     from benchmarks.throughput import run
 
@@ -480,6 +487,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_importance_arguments(imp)
     imp.set_defaults(func=_cmd_bench_importance)
+
+    from benchmarks.diversity import __doc__ as diversity_doc
+    from benchmarks.diversity import add_arguments as add_diversity_arguments
+
+    div = bsub.add_parser(
+        "diversity",
+        help="closed-loop generation diversity: DPGMM clusters of realized 3 s trajectories, TAE against IDM traffic",
+        description=" ".join(p.replace("``", "").replace("\n", " ") for p in diversity_doc.split("\n\n")[:2]),
+    )
+    add_diversity_arguments(div)
+    div.set_defaults(func=_cmd_bench_diversity)
     return parser
 
 

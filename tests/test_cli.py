@@ -63,6 +63,7 @@ def test_fit_headway_writes_json_and_plot(tmp_path, capsys):
         ["sweep"],
         ["bench", "throughput"],
         ["bench", "importance"],
+        ["bench", "diversity"],
     ],
 )
 def test_every_help_page_renders(command, capsys):
