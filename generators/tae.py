@@ -224,6 +224,36 @@ class Attention(nn.Module):
         v = v_part + fnn.linear(rel, self.v.weight[:, d:])
         return self._attend(query, k, v, mask)
 
+    def attend_gathered(
+        self,
+        query: torch.Tensor,
+        k_src: torch.Tensor,
+        v_src: torch.Tensor,
+        index: torch.Tensor,
+        rel_pos: torch.Tensor,
+        mask: torch.Tensor,
+    ) -> torch.Tensor:
+        """``forward_projected(query, k_src[index], v_src[index], rel_pos, mask)`` with the gather done here.
+
+        ``k_src``, ``v_src`` [L, dim] are :meth:`project_keys` outputs of a key set shared by the queries and
+        ``index`` [B, N] (long) picks each query's keys. Same values as :meth:`forward_projected` with fewer
+        intermediate [B, N, dim] tensors (it works in place: inference only).
+        """
+        rel = rel_pos / POS_SCALE_M
+        d = self.k.weight.shape[1] - 2
+        # row 0 of the sources is the null key, so one gather gives the [B, 1 + N, dim] keys in attention order
+        b, n = index.shape
+        flat = torch.cat([torch.zeros_like(index[:, :1]), index + 1], dim=1).reshape(-1)
+        null = self.null[0]
+        k = torch.cat([null, k_src]).index_select(0, flat).view(b, n + 1, -1)
+        v = torch.cat([null, v_src]).index_select(0, flat).view(b, n + 1, -1)
+        k[:, 1:] += fnn.linear(rel, self.k.weight[:, d:])
+        v[:, 1:] += fnn.linear(rel, self.v.weight[:, d:])
+        ok = torch.cat([torch.ones_like(mask[:, :1]), mask], dim=1)
+        logits = k.mul_(self.q(query).unsqueeze(1)).sum(-1) * self.scale
+        logits = logits.masked_fill(~ok, float("-inf"))
+        return v.mul_(torch.softmax(logits, dim=1).unsqueeze(-1)).sum(1)
+
     def _attend(self, query: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         k = torch.cat([self.null.expand(k.shape[0], 1, -1), k], dim=1)
         v = torch.cat([self.null.expand(v.shape[0], 1, -1), v], dim=1)
@@ -349,10 +379,6 @@ def car_following_rollout(
     horizon = steps * DT_S
     n_sub = int(round(horizon / substep_s))
     h = horizon / n_sub
-    v = v_now.clamp(min=0.0)
-    gap = gap_now
-    x = torch.zeros_like(v_now)
-    xs = [x]
     relax = relax_s.clamp(min=h)
     if not torch.is_grad_enabled() and not torch.jit.is_tracing():  # inference: the same law in numpy, faster on CPU
         out = _car_following_numpy(
@@ -363,6 +389,10 @@ def car_following_rollout(
             min_gap_m,
         )
         return torch.as_tensor(out, dtype=v_now.dtype, device=v_now.device)
+    v = v_now.clamp(min=0.0)
+    gap = gap_now
+    x = torch.zeros_like(v_now)
+    xs = [x]
     for _ in range(n_sub):
         v_opt = torch.minimum(v_desired, gap.clamp(min=min_gap_m) / tau)
         acc = (v_opt - v) / relax
@@ -394,18 +424,19 @@ def _car_following_numpy(
 ) -> np.ndarray:
     """Numpy twin of :func:`car_following_rollout`'s loop (same law and integration) -> [B, steps]."""
     v = np.maximum(v_now, 0.0)
-    x = np.zeros_like(v)
-    xs = [x]
-    for _ in range(n_sub):
+    coarse = np.zeros((len(v), n_sub + 1))  # [B, n_sub + 1] positions at 0, h, 2h, ...
+    x = coarse[:, 0]
+    lead_step = lead_speed * h
+    for i in range(n_sub):
         acc = (np.minimum(v_desired, np.maximum(gap, min_gap_m) / tau) - v) / relax
-        acc = np.where(acc > 0, 3.0 * np.tanh(acc / 3.0), 8.0 * np.tanh(acc / 8.0))
+        limit = np.where(acc > 0, 3.0, 8.0)  # soft limits: 3 tanh(a / 3) accelerating, 8 tanh(a / 8) braking
+        acc = limit * np.tanh(acc / limit)
         v_next = np.maximum(v + acc * h, 0.0)
         step = 0.5 * (v + v_next) * h
         x = x + step
-        gap = gap + lead_speed * h - step
+        coarse[:, i + 1] = x
+        gap = gap + lead_step - step
         v = v_next
-        xs.append(x)
-    coarse = np.stack(xs, axis=1)
     t = np.arange(1, steps + 1) * DT_S / h
     lo = np.minimum(np.floor(t).astype(np.int64), n_sub - 1)
     frac = (t - lo)[None, :]
@@ -496,31 +527,55 @@ class TAE(nn.Module):
         x: torch.Tensor,
         lead: dict[str, torch.Tensor],
         v_desired: torch.Tensor | None = None,
+        terms=None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """As :meth:`decode`, also returning the desired speed [B] (m/s) of the car-following rollout.
 
         ``v_desired`` [B] (m/s), if given, replaces the decoded desired speed where it is not NaN (closed loop
         keeps a driver's desired speed for the episode; the decoded one is relative to the present speed). The
-        vanilla variant has no rollout and returns its present speed.
+        vanilla variant has no rollout and returns its present speed. ``terms``: a callable computing
+        :meth:`decoder_terms` (e.g. a traced one; default the method itself).
         """
         cfg = self.cfg
-        parts = [latents["z_gauss"]] if self.vanilla else [latents["z_int"], latents["z_gauss"]]
+        v0 = lead["v0"]
+        if self.vanilla:
+            parts = [latents["z_gauss"]]
+            if self.dec_context is not None:
+                parts.append(self.dec_context(x))
+            raw = self.decoder(torch.cat(parts, dim=-1))
+            res = raw[:, : cfg.future_steps * 2].reshape(-1, cfg.future_steps, 2) * (POS_SCALE_M / 10.0)
+            t = torch.arange(1, cfg.future_steps + 1, dtype=raw.dtype, device=raw.device) * DT_S
+            return v0.unsqueeze(1) * t.view(1, -1, 1) + res, v0[:, 0]
+        terms = terms or self.decoder_terms
+        res, tau, v_desired, relax, lat = terms(latents["z_int"], latents["u"], latents["z_gauss"], x, v0, v_desired)
+        long = car_following_rollout(v0[:, 0], lead["gap"], lead["speed"], tau, v_desired, relax, cfg.future_steps)
+        return torch.stack([long, lat], dim=-1) + res, v_desired
+
+    def decoder_terms(
+        self,
+        z_int: torch.Tensor,
+        u: torch.Tensor,
+        z_gauss: torch.Tensor,
+        x: torch.Tensor,
+        v0: torch.Tensor,
+        v_desired: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, ...]:
+        """The fully-connected part of :meth:`decode_with_speed` (TAE variant), everything but the car-following
+        rollout: residual [B, F, 2] (m), tau [B] (s), desired speed [B] (m/s), relaxation time [B] (s) and the
+        lateral base motion [B, F] (m), from the latents, x [B, D] and the present velocity v0 [B, 2] (m/s)."""
+        cfg = self.cfg
+        parts = [z_int, z_gauss]
         if self.dec_context is not None:
             parts.append(self.dec_context(x))
         raw = self.decoder(torch.cat(parts, dim=-1))
         res = raw[:, : cfg.future_steps * 2].reshape(-1, cfg.future_steps, 2) * (POS_SCALE_M / 10.0)
         t = torch.arange(1, cfg.future_steps + 1, dtype=raw.dtype, device=raw.device) * DT_S
-        v0 = lead["v0"]
-        if self.vanilla:
-            base = v0.unsqueeze(1) * t.view(1, -1, 1)
-            return base + res, v0[:, 0]
-        tau = self.headway_from_score(latents["u"])[:, 0]
+        tau = self.headway_from_score(u)[:, 0]
         decoded = v0[:, 0] + 5.0 * torch.tanh(raw[:, -2])
         v_desired = decoded if v_desired is None else torch.where(torch.isnan(v_desired), decoded, v_desired)
         relax = 0.5 + 4.5 * torch.sigmoid(raw[:, -1])
-        long = car_following_rollout(v0[:, 0], lead["gap"], lead["speed"], tau, v_desired, relax, cfg.future_steps)
         lat = v0[:, 1:2] * t.view(1, -1)
-        return torch.stack([long, lat], dim=-1) + res, v_desired
+        return res, tau, v_desired, relax, lat
 
     def forward(self, batch: dict[str, torch.Tensor], decode: bool = True) -> dict[str, torch.Tensor]:
         """Encode and reconstruct: the latents plus ``x`` [B, D], ``lead`` (leader state) and, if ``decode``,
@@ -546,6 +601,11 @@ def encode_lane_graph(model: TAE, lane_nodes: torch.Tensor, lane_rel: torch.Tens
     """Lane-segment features [L, D] of a scene's lane graph (static: compute once per road and reuse)."""
     ones = torch.ones(1, lane_nodes.shape[0], dtype=torch.bool)
     return model.features.lanes(lane_nodes.unsqueeze(0), lane_rel.unsqueeze(0), ones)[0]
+
+
+def _rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``src[index]`` for a 2-D ``src`` [L, D] and an index tensor [...] (by index_select: faster than indexing)."""
+    return src.index_select(0, index.reshape(-1)).view(*index.shape, src.shape[1])
 
 
 @torch.no_grad()
@@ -597,7 +657,9 @@ def scene_context(
     k = min(max_neighbours, pos.shape[0])
     nd, nidx = torch.topk(d, k, dim=1, largest=False)
     nbr_ok = torch.isfinite(nd)
-    nbr_rel = states[nidx, -1] - torch.cat([tpos, torch.zeros(len(targets), 3)], dim=1).unsqueeze(1)  # [B, K, 5]
+    nbr_rel = _rows(states[:, -1], nidx) - torch.cat([tpos, torch.zeros(len(targets), 3)], dim=1).unsqueeze(
+        1
+    )  # [B, K, 5]
     if lane_select is not None:
         lidx, lane_ok = lane_select
     else:
@@ -610,7 +672,7 @@ def scene_context(
         {
             "nbr_hist": nbr_rel.unsqueeze(2),
             "nbr_mask": nbr_ok.unsqueeze(2),
-            "nbr_size": sizes[nidx],
+            "nbr_size": _rows(sizes, nidx),
             "target_size": sizes[targets],
             "target_hist": states[targets, -1:, :],
         }
@@ -620,9 +682,8 @@ def scene_context(
         lane_kv = f.actor_map.project_keys(lanes)
     actor_kv = f.actor_actor.project_keys(actor)
     target = actor[targets]
-    map_ctx = f.actor_map.forward_projected(
-        target, lane_kv[0][lidx], lane_kv[1][lidx], lane_nodes[lidx, :2] - tpos.unsqueeze(1), lane_ok
-    )
-    actor_ctx = f.actor_actor.forward_projected(target, actor_kv[0][nidx], actor_kv[1][nidx], nbr_rel[..., :2], nbr_ok)
+    lane_rel = _rows(lane_nodes[:, :2], lidx) - tpos.unsqueeze(1)
+    map_ctx = f.actor_map.attend_gathered(target, lane_kv[0], lane_kv[1], lidx, lane_rel, lane_ok)
+    actor_ctx = f.actor_actor.attend_gathered(target, actor_kv[0], actor_kv[1], nidx, nbr_rel[..., :2], nbr_ok)
     x = f.fuse(torch.cat([target, map_ctx, actor_ctx, leader_features(lead)], dim=-1))
     return x, lead

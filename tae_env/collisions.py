@@ -39,10 +39,18 @@ def overlap_sat(ca: np.ndarray, cb: np.ndarray, ha: np.ndarray, hb: np.ndarray) 
 BELOW_TOLERANCE_M = 0.01
 
 
+def half_extents_from(
+    cos_h: np.ndarray, sin_h: np.ndarray, length: np.ndarray, width: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Half sizes (m) along x and y of each outline's axis-aligned bounding box, from the cosines and sines of the
+    headings (all [N])."""
+    c, sn = np.abs(cos_h), np.abs(sin_h)
+    return 0.5 * (length * c + width * sn), 0.5 * (length * sn + width * c)
+
+
 def _half_extents(heading: np.ndarray, length: np.ndarray, width: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Half sizes (m) along x and y of each outline's axis-aligned bounding box."""
-    c, sn = np.abs(np.cos(heading)), np.abs(np.sin(heading))
-    return 0.5 * (length * c + width * sn), 0.5 * (length * sn + width * c)
+    return half_extents_from(np.cos(heading), np.sin(heading), length, width)
 
 
 def colliding_pairs(
@@ -52,20 +60,25 @@ def colliding_pairs(
     length: np.ndarray,
     width: np.ndarray,
     active: np.ndarray,
+    half_extents: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Every pair of active vehicles whose outlines overlap.
 
     Broad phase: sweep and prune along x over the axis-aligned bounding boxes (vehicles sorted by x), then a box
-    overlap test; exact phase: the separating-axis test on the remaining candidates.
+    overlap test; exact phase: the separating-axis test on the remaining candidates. ``half_extents``: the
+    bounding-box half sizes [N] of every row (:func:`half_extents_from`), if already computed.
 
     Returns:
         i, j: [P] int64 vehicle rows, each pair once.
     """
-    rows = np.flatnonzero(active)
+    rows = active.nonzero()[0]
     empty = np.zeros(0, dtype=np.int64)
     if len(rows) < 2:
         return empty, empty
-    hx, hy = _half_extents(heading[rows], length[rows], width[rows])
+    if half_extents is None:
+        hx, hy = _half_extents(heading[rows], length[rows], width[rows])
+    else:
+        hx, hy = half_extents[0][rows], half_extents[1][rows]
     reach = 2.0 * float(hx.max())
     order = np.argsort(x[rows], kind="stable")
     xs, ys, hx, hy = x[rows][order], y[rows][order], hx[order], hy[order]
@@ -105,6 +118,7 @@ def nearest_outline(
     active: np.ndarray,
     disjoint: bool = False,
     below: float = float("inf"),
+    half_extents: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[float, int]:
     """Smallest distance (m) between the outline of vehicle ``row`` and any other active vehicle's (0 on overlap).
 
@@ -113,20 +127,24 @@ def nearest_outline(
     overlaps ``row``'s (known from :func:`colliding_pairs`) and skips the overlap test. With ``below``, only a
     distance under it (by more than ``BELOW_TOLERANCE_M``) is of interest: if no bounding-box lower bound is under
     it, that lower bound is returned with partner -1 (the caller keeps a running minimum under ``below``).
+    ``half_extents``: the bounding-box half sizes [N] of every row (:func:`half_extents_from`), if already computed.
 
     Returns:
         (distance, partner row); (inf, -1) when no other vehicle is active.
     """
-    others = np.flatnonzero(active)
-    others = others[others != row]
-    if len(others) == 0:
+    is_other = active.copy()
+    is_other[row] = False
+    if not is_other.any():
         return float("inf"), -1
-    dx, dy = np.abs(x[others] - x[row]), np.abs(y[others] - y[row])
-    hx, hy = _half_extents(heading, length, width)
-    # distance between axis-aligned bounding boxes: a lower bound of the outline distance
-    box = np.hypot(np.maximum(dx - hx[others] - hx[row], 0.0), np.maximum(dy - hy[others] - hy[row], 0.0))
-    if box.min() >= below - BELOW_TOLERANCE_M:
-        return float(box.min()), -1
+    hx, hy = _half_extents(heading, length, width) if half_extents is None else half_extents
+    # distance between axis-aligned bounding boxes (every row, then the others): a lower bound of the outline distance
+    dx_all, dy_all = np.abs(x - x[row]), np.abs(y - y[row])
+    box_all = np.hypot(np.maximum(dx_all - hx - hx[row], 0.0), np.maximum(dy_all - hy - hy[row], 0.0))
+    box_min = float(np.where(is_other, box_all, np.inf).min())
+    if box_min >= below - BELOW_TOLERANCE_M:
+        return box_min, -1
+    others = is_other.nonzero()[0]
+    dx, dy, box = dx_all[others], dy_all[others], box_all[others]
     centre = np.hypot(dx, dy)
     radius = 0.5 * np.hypot(length, width)
     lower = np.maximum(centre - radius[others] - radius[row], box)

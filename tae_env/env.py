@@ -15,7 +15,7 @@ from highway_env.envs.common.action import action_factory
 from highway_env.envs.common.observation import observation_factory
 from highway_env.envs.highway_env import HighwayEnv
 from highway_env.envs.merge_env import MergeEnv
-from highway_env.road.road import Road, RoadNetwork
+from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.kinematics import Vehicle
 
 from tae_env import collisions, traffic
@@ -25,7 +25,7 @@ from tae_env.observation import FastKinematics
 from tae_env.road_geometry import LaneTable
 from tae_env.tae_policy import TAEPolicy, load_model
 from tae_env.traffic import EGO, IDM, TAE, HistoryBuffer, TrafficState
-from tae_env.vehicles import ArrayVehicle
+from tae_env.vehicles import ArrayRoad, ArrayVehicle
 
 OBSTACLE = 3
 #: Highway road length (m); longer when the duration needs it.
@@ -64,6 +64,20 @@ def _aggressiveness_colour(score: float) -> tuple[int, int, int]:
         return int(60 + 195 * k), int(120 + 100 * k), int(230 - 180 * k)
     k = (t - 0.5) / 0.5
     return 255, int(220 - 190 * k), int(50 - 20 * k)
+
+
+class _FrameKinematics:
+    """Trigonometry of one frame's state, computed once and shared by the history, collision and metric steps.
+
+    Attributes (each [N]): ``vx``, ``vy`` (m/s) and ``half_extents`` (half sizes along x and y of each outline's
+    axis-aligned bounding box, m), the same values as ``TrafficState.vx`` / ``vy`` and
+    :func:`tae_env.collisions.half_extents_from`.
+    """
+
+    def __init__(self, s: TrafficState) -> None:
+        c, sn = np.cos(s.heading), np.sin(s.heading)
+        self.vx, self.vy = s.speed * c, s.speed * sn
+        self.half_extents = collisions.half_extents_from(c, sn, s.length, s.width)
 
 
 class _FastObservationType:
@@ -169,7 +183,9 @@ class _TAEStress:
     def _reset(self) -> None:
         key = (self.SCENARIO, self.config["lanes_count"], float(self.config["duration"]))
         network, self.lanes, self.policy = _road_assets(key, self._make_network, self.model)
-        self.road = Road(network=network, np_random=self.np_random, record_history=self.config["show_trajectories"])
+        self.road = ArrayRoad(
+            network=network, np_random=self.np_random, record_history=self.config["show_trajectories"]
+        )
         if self.SCENARIO == "merge":
             from highway_env.vehicle.objects import Obstacle
 
@@ -255,9 +271,16 @@ class _TAEStress:
             s.kind[r] = OBSTACLE
         s.lane, s.lane_offset, s.on_road = lane, off, on_road
         self.state = s
+        # kinds and sizes are fixed for the episode: masks and the leader reach are computed once
+        self._tae_kind = s.kind == TAE
+        self._bg_kind = self._tae_kind | (s.kind == IDM)  # background vehicles moved by the array engine
+        self._has_idm = bool((s.kind == IDM).any())
+        self._moving_kind = s.kind != OBSTACLE
+        self._has_obstacles = not bool(self._moving_kind.all())
+        self._leader_reach = traffic.leader_reach(s.width)
         self.spawn_u = u_spawn[rows]
         self.lane_centre_y, self.lane_heading = centre, lane_heading
-        self.lead, self.lead_gap = traffic.leaders(s)
+        self.lead, self.lead_gap = traffic.leaders(s, self._leader_reach)
         self.plan_fallback = np.zeros(n, dtype=np.int64)
         self.idm_target_y = np.full(n, np.nan)  # lane-centre y an IDM vehicle is changing to (NaN = none)
         self.last_lane_change = np.full(n, -np.inf)
@@ -281,6 +304,7 @@ class _TAEStress:
         self.controlled_vehicles = [ego]
         self.bg_objects = [ArrayVehicle(self.road, s, r, lt.index) for r in range(1, len(rows))]
         self.road.vehicles = [ego, *self.bg_objects]
+        self.road.state = s
         self.bg_rows = np.arange(1, len(rows))
 
     def _queue_members(self, chains: list, chain_of: np.ndarray, ego_chain: int, c: int) -> list[int]:
@@ -536,9 +560,11 @@ class _TAEStress:
     def _idm_lane_changes(self) -> None:
         """MOBIL lane changes of the IDM vehicles, decided at every replan (as highway-env's IDM vehicles do)."""
         s = self.state
+        if not self._has_idm:
+            return
         done = ~np.isnan(self.idm_target_y) & (np.abs(s.y - np.nan_to_num(self.idm_target_y)) < 0.3)
         self.idm_target_y[done] = np.nan
-        rows = np.flatnonzero((s.kind == IDM) & s.active & ~s.crashed & np.isnan(self.idm_target_y) & (s.lane >= 0))
+        rows = ((s.kind == IDM) & s.active & ~s.crashed & np.isnan(self.idm_target_y) & (s.lane >= 0)).nonzero()[0]
         if not len(rows):
             return
         own = traffic.idm_acceleration(s, self.lead, self.lead_gap)[rows]
@@ -559,7 +585,7 @@ class _TAEStress:
         s = self.state
         self._idm_lane_changes()
         self._update_intentions()
-        rows = np.flatnonzero((s.kind == TAE) & s.active & ~s.crashed)
+        rows = (self._tae_kind & s.active & ~s.crashed).nonzero()[0]
         s.plan_ok[:] = False
         self.plan_fallback[:] = 0
         self.plan_time = self.time_s
@@ -612,7 +638,7 @@ class _TAEStress:
         self.profile_rows = good
         self.profiles = traffic.plan_profiles(s.plan[good], s.heading[good])
         tail = (plan[ok, -1] - plan[ok, -2]) / traffic.PLAN_DT_S
-        s.target_speed[good] = np.clip(np.hypot(tail[:, 0], tail[:, 1]), 1.0, traffic.MAX_SPEED_MPS)
+        s.target_speed[good] = traffic.clip(np.hypot(tail[:, 0], tail[:, 1]), 1.0, traffic.MAX_SPEED_MPS)
 
     def _lane_anchored_lateral(self, rows: np.ndarray, plan_x: np.ndarray) -> np.ndarray:
         """Lateral reference [R, 30] (m) of keep-lane plans: the lane centreline at the plan's x, approached from
@@ -622,9 +648,12 @@ class _TAEStress:
         drift, so a keep-lane plan keeps TAE's longitudinal profile and is anchored to its lane laterally.
         """
         s = self.state
-        lane = np.repeat(s.lane[rows].clip(0), plan_x.shape[1])
-        centre, _ = self.lanes.centre(lane, plan_x.reshape(-1))
-        centre = centre.reshape(plan_x.shape)
+        lane = np.maximum(s.lane[rows], 0)
+        if self.lanes.parallel_straight:  # the centreline y does not depend on x
+            centre = self.lanes.y0[lane][:, None]
+        else:
+            centre, _ = self.lanes.centre(np.repeat(lane, plan_x.shape[1]), plan_x.reshape(-1))
+            centre = centre.reshape(plan_x.shape)
         t = np.arange(1, plan_x.shape[1] + 1) * traffic.PLAN_DT_S
         decay = np.exp(-t / LANE_CENTRING_S)[None, :]
         return centre + s.lane_offset[rows, None] * decay
@@ -645,14 +674,14 @@ class _TAEStress:
         """Finish completed lane changes (back to keep) and start route lane changes before a lane ends."""
         s = self.state
         lt = self.lanes
-        active = np.flatnonzero((self.intention > 0) & s.active)
+        active = ((self.intention > 0) & s.active).nonzero()[0]
         if len(active):
             shift = (self.lane_centre_y[active] - self.intention_start_y[active]) * self.intention_dir_y[active]
             done = active[shift > 2.0]
             self.intention[done] = self.baseline[done]
             self.lane_change_active[done] = False
             self.metrics.lane_changes_done += len(done)
-        rows = np.flatnonzero((s.kind == TAE) & s.active & (s.lane >= 0) & ~(self.intention > 0))
+        rows = (self._tae_kind & s.active & (s.lane >= 0) & (self.intention <= 0)).nonzero()[0]
         if len(rows):
             lane = s.lane[rows]
             ends = (lt.successor[lane] < 0) & (lt.x_end[lane] < lt.road_end_x - 1.0)
@@ -690,11 +719,12 @@ class _TAEStress:
             s.accel[0] = float(ego.action.get("acceleration", 0.0)) if isinstance(ego.action, dict) else 0.0
             self.frame += 1
             self._update_lanes()
+            kin = _FrameKinematics(s)
             if self.frame % history_every == 0:
-                self.history.record(s)
+                self.history.record(s, kin.vx, kin.vy)
                 self._sample_headways()
-            self._check_collisions()
-            self._ego_metrics(dt)
+            self._check_collisions(kin)
+            self._ego_metrics(dt, kin)
             self.steps += 1
             if ego.crashed:
                 # keep simulating the frames of this step (highway-env does), the ego brakes to a stop
@@ -705,70 +735,83 @@ class _TAEStress:
 
     def _step_background(self, dt: float) -> None:
         s = self.state
-        bg = np.flatnonzero(s.active & (s.kind != EGO) & (s.kind != OBSTACLE))
+        bg = (s.active & self._bg_kind).nonzero()[0]
         if not len(bg):
             return
         lead, gap = self.lead, self.lead_gap
-        tracked = bg[(s.kind[bg] == TAE) & s.plan_ok[bg]]
+        tae = self._tae_kind[bg]
+        on_plan = tae & s.plan_ok[bg]
+        tracked = bg[on_plan]
         reason = self.plan_fallback.copy()
         if len(tracked):
             t = (self.frame - round(self.plan_time * self.config["simulation_frequency"])) * dt
-            if not np.array_equal(tracked, self.profile_rows):  # rows left since the replan (exits)
-                pick = np.searchsorted(self.profile_rows, tracked)
+            rows = self.profile_rows
+            if len(tracked) != len(rows) or not (tracked == rows).all():  # rows left since the replan (exits)
+                pick = np.searchsorted(rows, tracked)
                 self.profile_rows, self.profiles = tracked, {k: v[pick] for k, v in self.profiles.items()}
             s.accel[tracked], s.steering[tracked] = traffic.track_plans(s, tracked, t, self.profiles)
-            applied = np.where(s.crashed, -s.speed, np.clip(s.accel, -traffic.MAX_BRAKE_MPS2, traffic.MAX_ACCEL_MPS2))
-            need = traffic.required_deceleration(s, lead, gap, lead_accel=applied)[tracked]
+            applied = np.where(
+                s.crashed, -s.speed, traffic.clip(s.accel, -traffic.MAX_BRAKE_MPS2, traffic.MAX_ACCEL_MPS2)
+            )
+            need = traffic.required_deceleration(s, lead, gap, lead_accel=applied, rows=tracked)
             brake = need > EMERGENCY_DECEL_MPS2
             if brake.any():
                 rows = tracked[brake]
                 s.accel[rows] = np.minimum(s.accel[rows], -need[brake])
                 reason[rows] = FALLBACK_REASONS.index("emergency_braking")
-        idm = bg[~((s.kind[bg] == TAE) & s.plan_ok[bg])]
+        idm = bg[~on_plan]
         if len(idm):
             s.accel[idm] = traffic.idm_acceleration(s, lead, gap)[idm]
             s.steering[idm] = traffic.lane_keeping_steering(s, idm, self.lane_heading[idm], self.idm_target_y[idm])
         traffic.bicycle_step(s, bg, dt)
-        bg_tae = bg[(s.kind[bg] == TAE) & ~s.crashed[bg]]  # crashed vehicles are out of play, not counted
+        bg_tae = bg[tae & ~s.crashed[bg]]  # crashed vehicles are out of play, not counted
         self.metrics.tae_designated_steps += len(bg_tae)
-        counts = np.bincount(reason[bg_tae], minlength=len(FALLBACK_REASONS))
-        self.metrics.tae_steps += int(counts[0])
-        for k in np.flatnonzero(counts[1:]) + 1:
-            self.metrics.fallbacks[FALLBACK_REASONS[k]] += int(counts[k])
+        counts = np.bincount(reason[bg_tae], minlength=len(FALLBACK_REASONS)).tolist()
+        self.metrics.tae_steps += counts[0]
+        for k in range(1, len(counts)):
+            if counts[k]:
+                self.metrics.fallbacks[FALLBACK_REASONS[k]] += counts[k]
 
     def _update_lanes(self) -> None:
         s = self.state
         lane, off, on_road, centre, heading = self.lanes.locate(s.x, s.y)
-        moving = s.kind != OBSTACLE
-        s.lane = np.where(moving, lane, s.lane)
-        s.lane_offset = np.where(moving, off, s.lane_offset)
-        s.on_road = np.where(moving, on_road, s.on_road)
-        changed = moving & (np.abs(centre - self.lane_centre_y) > 2.0)
+        if self._has_obstacles:  # obstacles keep their lane values
+            moving = self._moving_kind
+            s.lane = np.where(moving, lane, s.lane)
+            s.lane_offset = np.where(moving, off, s.lane_offset)
+            s.on_road = np.where(moving, on_road, s.on_road)
+            changed = moving & (np.abs(centre - self.lane_centre_y) > 2.0)
+        else:
+            s.lane, s.lane_offset, s.on_road = lane, off, on_road
+            changed = np.abs(centre - self.lane_centre_y) > 2.0
         self.last_lane_change[changed] = self.time_s
         self.lane_centre_y = centre
         self.lane_heading = heading
-        bg = s.active & (s.kind != EGO) & (s.kind != OBSTACLE)
-        self.metrics.background_steps += int(bg.sum())
-        self.metrics.offroad_steps += int((bg & ~s.on_road).sum())
+        bg = s.active & self._bg_kind
+        self.metrics.background_steps += int(np.count_nonzero(bg))
+        self.metrics.offroad_steps += int(np.count_nonzero(bg & ~s.on_road))
         exited = bg & (s.x > self.lanes.road_end_x - 1.0)
         if exited.any():
             s.active[exited] = False
             gone = {int(r) for r in np.flatnonzero(exited)}
             self.road.vehicles = [v for v in self.road.vehicles if getattr(v, "_row", -1) not in gone]
-        self.lead, self.lead_gap = traffic.leaders(s)
+        self.lead, self.lead_gap = traffic.leaders(s, self._leader_reach)
 
-    def _lateral_speed(self) -> np.ndarray:
+    def _lateral_speed(self, rows: np.ndarray | None = None) -> np.ndarray:
+        """Speed across the lane (m/s, + = right) of every row, or of ``rows``."""
         s = self.state
-        return s.speed * np.sin(s.heading - self.lane_heading)
+        if rows is None:
+            return s.speed * np.sin(s.heading - self.lane_heading)
+        return s.speed[rows] * np.sin(s.heading[rows] - self.lane_heading[rows])
 
     def _sample_headways(self) -> None:
         s = self.state
-        rows = np.flatnonzero((s.kind == TAE) & s.active & ~s.crashed)
+        rows = (self._tae_kind & s.active & ~s.crashed).nonzero()[0]
         if not len(rows):
             return
-        lead, gap = self.lead[rows], self.lead_gap[rows]
+        lead = self.lead[rows]
         has = lead >= 0
-        rows, lead, gap = rows[has], lead[has], gap[has]
+        rows, lead, gap = rows[has], lead[has], self.lead_gap[rows][has]
         front_gap = gap + s.length[lead]  # bumper gap + leader length = front-to-front
         v = s.speed[rows]
         hw = front_gap / np.maximum(v, 0.5)
@@ -777,13 +820,14 @@ class _TAEStress:
             & (hw < 6.0)
             & (np.abs(v - s.speed[lead]) <= 2.0)
             & (np.abs(s.accel[rows]) <= 1.5)
-            & (np.abs(self._lateral_speed()[rows]) < 0.3)
+            & (np.abs(self._lateral_speed(rows)) < 0.3)
         )
         self.metrics.add_headways(hw[steady])
 
-    def _check_collisions(self) -> None:
+    def _check_collisions(self, kin: _FrameKinematics | None = None) -> None:
         s = self.state
-        i, j = collisions.colliding_pairs(s.x, s.y, s.heading, s.length, s.width, s.active)
+        half = None if kin is None else kin.half_extents
+        i, j = collisions.colliding_pairs(s.x, s.y, s.heading, s.length, s.width, s.active, half_extents=half)
         self._ego_touching = bool(len(i)) and bool(((i == 0) | (j == 0)).any())
         if not len(i):
             return
@@ -812,17 +856,27 @@ class _TAEStress:
                     s.crashed[r] = s.kind[r] != OBSTACLE
         s.crashed[0] = self.vehicle.crashed
 
-    def _ego_metrics(self, dt: float) -> None:
+    def _ego_metrics(self, dt: float, kin: _FrameKinematics | None = None) -> None:
         s = self.state
         m = self.metrics
+        kin = kin or _FrameKinematics(s)
         if self._ego_touching:
             d = 0.0
         else:
             d, _ = collisions.nearest_outline(
-                0, s.x, s.y, s.heading, s.length, s.width, s.active, disjoint=True, below=m.min_distance
+                0,
+                s.x,
+                s.y,
+                s.heading,
+                s.length,
+                s.width,
+                s.active,
+                disjoint=True,
+                below=m.min_distance,
+                half_extents=kin.half_extents,
             )
         m.min_distance = min(m.min_distance, d)
-        ttc = collisions.time_to_collision(0, s.x, s.y, s.vx, s.length, s.width, s.active)
+        ttc = collisions.time_to_collision(0, s.x, s.y, kin.vx, s.length, s.width, s.active)
         m.min_ttc = min(m.min_ttc, ttc)
         m.frames += 1
         m.ego_distance_m += float(s.speed[0]) * dt

@@ -75,22 +75,22 @@ class FastKinematics:
     def observe(self, s: TrafficState) -> np.ndarray:
         """[vehicles_count, features] float32 observation of row 0."""
         cols = {
-            "presence": np.ones(s.n),
-            "x": s.x,
-            "y": s.y,
-            "vx": s.vx,
-            "vy": s.vy,
-            "heading": s.heading,
-            "cos_h": np.cos(s.heading),
-            "sin_h": np.sin(s.heading),
+            "presence": lambda: np.ones(s.n),
+            "x": lambda: s.x,
+            "y": lambda: s.y,
+            "vx": lambda: s.vx,
+            "vy": lambda: s.vy,
+            "heading": lambda: s.heading,
+            "cos_h": lambda: np.cos(s.heading),
+            "sin_h": lambda: np.sin(s.heading),
         }
-        table = np.stack([cols[f] for f in self.features], axis=1)  # [N, F]
+        table = np.stack([cols[f]() for f in self.features], axis=1)  # [N, F]
         dist = np.hypot(s.x - s.x[0], s.y - s.y[0])
         ok = s.active & (dist < PERCEPTION_DISTANCE_M)
         ok[0] = False
         if not self.see_behind:
             ok &= (s.x - s.x[0]) > -2.0 * s.length[0]
-        rows = np.flatnonzero(ok)
+        rows = ok.nonzero()[0]
         rows = rows[np.argsort(dist[rows], kind="stable")][: self.count - 1]
         others = table[rows].copy()
         if not self.absolute:

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from tae_env.traffic import clip
+
 SAMPLE_M = 2.0
 
 
@@ -81,6 +83,8 @@ class LaneTable:
             and np.allclose(self.width, self.width[0])
             and np.allclose(np.diff(self.y0), self.width[0])
         )
+        if self.parallel_straight:  # first centreline y, lane width, x range (m) as floats for locate
+            self._grid = (float(self.y0[0]), float(self.width[0]), float(self.x_start[0]), float(self.x_end[0]))
 
     def centre(self, lane: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Centreline y (m) and heading (rad) at ``x`` [N] of lanes ``lane`` [N] continued through their
@@ -107,11 +111,12 @@ class LaneTable:
             at x.
         """
         if self.parallel_straight:
-            k = np.clip(np.rint((y - self.y0[0]) / self.width[0]).astype(np.int64), 0, self.n_lanes - 1)
+            y0, width, x_start, x_end = self._grid
+            k = clip(np.rint((y - y0) / width).astype(np.int64), 0, self.n_lanes - 1)
             centre = self.y0[k]
-            inside = (x >= self.x_start[0]) & (x <= self.x_end[0])
+            inside = (x >= x_start) & (x <= x_end)
             lane = np.where(inside, k, -1)
-            on_road = inside & (np.abs(y - centre) <= 0.5 * self.width[0] + 1e-9)
+            on_road = inside & (np.abs(y - centre) <= 0.5 * width + 1e-9)
             return lane, y - centre, on_road, centre, np.where(inside, self.h0[k], 0.0)
         best = np.full(len(x), np.inf)
         lane = np.full(len(x), -1, dtype=np.int64)

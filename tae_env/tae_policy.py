@@ -21,7 +21,7 @@ LANE_CROP_M = 70.0
 #: Lane nodes each target attends to: within this radius (m), at most this many (as the training windows).
 LANE_RADIUS_M, MAX_LANE_NODES = 60.0, 64
 #: Traced encoders: targets and the lane crop are padded to multiples of these, and at most MAX_TRACES are kept.
-TARGET_BUCKET, LANE_BUCKET, MAX_TRACES = 8, 128, 32
+TARGET_BUCKET, LANE_BUCKET, MAX_TRACES = 8, 512, 32
 
 _MODELS: dict[str, tuple[TAE, dict]] = {}
 
@@ -83,6 +83,7 @@ class TAEPolicy:
         self.traced = traced
         self._traces: dict[tuple, torch.jit.ScriptModule] = {}
         self._encoder = _Encoder(model).eval()
+        self._decoder_traces: dict[int, torch.jit.ScriptFunction] = {}
         graph, _ = from_highway_network(network)
         nodes = torch.as_tensor(graph.nodes, dtype=torch.float32)
         rel = torch.as_tensor(graph.node_rel, dtype=torch.long)
@@ -91,13 +92,20 @@ class TAEPolicy:
         order = torch.as_tensor(np.argsort(graph.nodes[:, 0], kind="stable"))
         self.lane_nodes = nodes[order].contiguous()
         self.lane_x = graph.nodes[order.numpy(), 0]
-        self.lane_xy = graph.nodes[order.numpy(), :2]
+        self.lane_y = graph.nodes[order.numpy(), 1]
+        self._window = np.arange(MAX_LANE_NODES)
+        self._one_hot = torch.eye(3)  # row k: intention k forced
         self.lane_feats = feats[order].contiguous()
         with torch.inference_mode():
             self.lane_kv = tuple(t.contiguous() for t in model.features.actor_map.project_keys(self.lane_feats))
         self.mu = float(model.cfg.agg_mu)
         self.sigma = float(model.cfg.agg_sigma)
         self.intention_prior = np.asarray(model.cfg.intention_prior, dtype=float)
+
+    def __deepcopy__(self, memo: dict) -> TAEPolicy:
+        """The policy is a read-only asset of its road, shared by the envs on it: a deep copy of an env shares it
+        (its traced functions cannot be copied)."""
+        return self
 
     def _traced_encoder(self, args: tuple, select: tuple) -> tuple:
         """The encoder traced with TorchScript for these shapes (traced once per shape, then reused)."""
@@ -116,6 +124,29 @@ class TAEPolicy:
             self._traces[key] = fn
         return fn(*args, *select)
 
+    def _traced_decoder_terms(self, *args: torch.Tensor) -> tuple:
+        """:meth:`TAE.decoder_terms` traced with TorchScript as a function, once per batch size (the same
+        operations as eager mode, with the weights as constants)."""
+        b = len(args[0])
+        fn = self._decoder_traces.get(b)
+        if fn is None:
+            try:
+                with torch.no_grad(), warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    model = self.model
+
+                    def decoder_terms(*tensors):
+                        return model.decoder_terms(*tensors)
+
+                    fn = torch.jit.trace(decoder_terms, args, check_trace=False)
+            except (RuntimeError, torch.jit.Error):  # pragma: no cover - tracing unsupported: stay eager
+                self.traced = False
+                return self.model.decoder_terms(*args)
+            if len(self._decoder_traces) >= MAX_TRACES:
+                self._decoder_traces.pop(next(iter(self._decoder_traces)))
+            self._decoder_traces[b] = fn
+        return fn(*args)
+
     def _lane_windows(self, pos: np.ndarray, lo: int, hi: int) -> tuple[torch.Tensor, torch.Tensor] | None:
         """Each target's lane nodes within ``LANE_RADIUS_M`` as (indices into the crop [lo, hi), validity), both
         [B, MAX_LANE_NODES], from an x window on the sorted nodes; None when a window holds more nodes than the
@@ -125,10 +156,11 @@ class TAEPolicy:
         stop = np.searchsorted(xs, pos[:, 0] + LANE_RADIUS_M, side="right")
         if (stop - start).max(initial=0) > MAX_LANE_NODES:
             return None
-        idx = start[:, None] + np.arange(MAX_LANE_NODES)[None, :]
+        idx = start[:, None] + self._window[None, :]
         inside = idx < stop[:, None]
         idx = np.minimum(idx, max(hi - lo - 1, 0))
-        d = np.hypot(*(self.lane_xy[lo + idx] - pos[:, None, :]).transpose(2, 0, 1))
+        node = lo + idx
+        d = np.hypot(self.lane_x[node] - pos[:, :1], self.lane_y[node] - pos[:, 1:])
         ok = inside & (d <= LANE_RADIUS_M)
         return torch.as_tensor(idx, dtype=torch.long), torch.as_tensor(ok)
 
@@ -230,11 +262,20 @@ class TAEPolicy:
         uf = torch.as_tensor(u_fixed, dtype=torch.float32)
         u = torch.where(torch.isnan(uf), u_enc, uf).unsqueeze(-1)
         forced = torch.as_tensor(intention, dtype=torch.long)
-        onehot = torch.nn.functional.one_hot(forced.clamp(min=0), 3).to(torch.float32)
+        onehot = self._one_hot[forced.clamp(min=0)]
         z_int = torch.where((forced >= 0).unsqueeze(-1), onehot, enc["z_int"])
         latents = {"z_int": z_int, "u": u, "z_gauss": enc["z_gauss"]}
-        given = None if v_desired is None else torch.as_tensor(v_desired, dtype=torch.float32)
-        rel, vd = self.model.decode_with_speed(latents, ctx["x"], ctx["lead"], given)
+        if self.traced:  # NaN = the decoded desired speed (a tensor either way, for the traced terms)
+            given = (
+                torch.full((len(u),), float("nan"))
+                if v_desired is None
+                else torch.as_tensor(v_desired, dtype=torch.float32)
+            )
+            terms = self._traced_decoder_terms
+        else:
+            given = None if v_desired is None else torch.as_tensor(v_desired, dtype=torch.float32)
+            terms = None
+        rel, vd = self.model.decode_with_speed(latents, ctx["x"], ctx["lead"], given, terms=terms)
         plan = rel.numpy().astype(np.float64) + ctx["origin"][:, None, :]
         finite = np.isfinite(plan).all(axis=(1, 2)) & np.isfinite(ctx["u"])
         return {

@@ -8,6 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 
+try:  # the ufunc behind np.clip (same results, without np.clip's Python-level dispatch)
+    from numpy._core.umath import clip
+except ImportError:  # numpy < 2
+    clip = np.clip
+
 EGO, TAE, IDM = 0, 1, 2
 #: Kinematic limits of background vehicles.
 MAX_STEERING_RAD = 0.35
@@ -77,14 +82,15 @@ class HistoryBuffer:
         self.mask = np.zeros((n, steps), dtype=bool)
         self.head = -1
 
-    def record(self, s: TrafficState) -> None:
-        """Append the current state of all rows (inactive rows are recorded as unobserved)."""
+    def record(self, s: TrafficState, vx: np.ndarray | None = None, vy: np.ndarray | None = None) -> None:
+        """Append the current state of all rows (inactive rows are recorded as unobserved); ``vx``, ``vy``: the
+        state's velocities [N] (m/s), if already computed."""
         self.head = (self.head + 1) % self.steps
         h = self.head
         self.states[:, h, 0] = s.x
         self.states[:, h, 1] = s.y
-        self.states[:, h, 2] = s.vx
-        self.states[:, h, 3] = s.vy
+        self.states[:, h, 2] = s.vx if vx is None else vx
+        self.states[:, h, 3] = s.vy if vy is None else vy
         self.states[:, h, 4] = s.heading
         self.mask[:, h] = s.active
 
@@ -105,20 +111,27 @@ class HistoryBuffer:
         return self.states[:, idx], self.mask[:, idx]
 
 
-def leaders(s: TrafficState) -> tuple[np.ndarray, np.ndarray]:
+def leader_reach(width: np.ndarray) -> np.ndarray:
+    """[N, N] lateral distance (m) under which row j counts as row i's leader: half the two widths plus
+    ``LEADER_LATERAL_MARGIN_M`` (depends on the widths only, so it can be computed once per episode)."""
+    return 0.5 * (width[None, :] + width[:, None]) + LEADER_LATERAL_MARGIN_M
+
+
+def leaders(s: TrafficState, reach: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Leader row of every row (-1 = none) and the bumper-to-bumper gap to it (m, inf without a leader).
 
     The leader is the nearest active vehicle ahead along x whose lateral distance is under half the two widths plus
-    ``LEADER_LATERAL_MARGIN_M``.
+    ``LEADER_LATERAL_MARGIN_M`` (``reach``: :func:`leader_reach` of ``s.width``, if already computed).
     """
+    if reach is None:
+        reach = leader_reach(s.width)
     dx = s.x[None, :] - s.x[:, None]  # [i, j]: j ahead of i
-    dy = np.abs(s.y[None, :] - s.y[:, None])
-    reach = 0.5 * (s.width[None, :] + s.width[:, None]) + LEADER_LATERAL_MARGIN_M
-    ok = (dx > 0) & (dy < reach) & s.active[None, :]
+    ok = (dx > 0) & (np.abs(s.y[None, :] - s.y[:, None]) < reach) & s.active[None, :]
     dist = np.where(ok, dx, np.inf)
     lead = dist.argmin(axis=1)
-    has = np.isfinite(dist[np.arange(s.n), lead])
-    gap = np.where(has, dist[np.arange(s.n), lead] - 0.5 * (s.length + s.length[lead]), np.inf)
+    nearest = dist.min(axis=1)  # = dist[i, lead[i]]
+    has = nearest < np.inf
+    gap = np.where(has, nearest - 0.5 * (s.length + s.length[lead]), np.inf)
     return np.where(has, lead, -1), gap
 
 
@@ -133,36 +146,46 @@ def idm_acceleration(s: TrafficState, lead: np.ndarray, gap: np.ndarray) -> np.n
 
 
 def required_deceleration(
-    s: TrafficState, lead: np.ndarray, gap: np.ndarray, margin_m: float = 2.0, lead_accel: np.ndarray | None = None
+    s: TrafficState,
+    lead: np.ndarray,
+    gap: np.ndarray,
+    margin_m: float = 2.0,
+    lead_accel: np.ndarray | None = None,
+    rows: np.ndarray | None = None,
 ) -> np.ndarray:
     """[N] constant deceleration (m/s^2, >= 0) that stops the closing on each row's leader ``margin_m`` short of it:
     ``dv^2 / (2 (gap - margin))`` for closing speed dv > 0, else 0.
 
     With ``lead_accel`` [N] (each row's acceleration, m/s^2), a leader braking at b > 0.5 m/s^2 is assumed to
     brake to a stop: the follower also needs ``v^2 / (2 (gap - margin + v_lead^2 / (2 b)))`` to stop behind it.
+    With ``rows`` [R], only those rows are computed (returns [R]; ``lead`` and ``gap`` stay [N]).
     """
+    speed = s.speed
+    if rows is not None:
+        lead, gap, speed = lead[rows], gap[rows], speed[rows]
     has = lead >= 0
-    v_lead = s.speed[lead.clip(0)]
-    dv = np.where(has, s.speed - v_lead, 0.0)
+    lead_row = np.maximum(lead, 0)
+    v_lead = s.speed[lead_row]
+    dv = np.where(has, speed - v_lead, 0.0)
     room = np.where(has, gap, np.inf) - margin_m
     need = dv * dv / (2.0 * np.maximum(room, 0.05))
     need = np.where(room <= 0.0, MAX_BRAKE_MPS2, need)  # inside the margin and still closing: full braking
     need = np.where(dv > 0, need, 0.0)
     if lead_accel is not None:
-        b = np.where(has, -lead_accel[lead.clip(0)], 0.0)
+        b = np.where(has, -lead_accel[lead_row], 0.0)
         braking = has & (b > 0.5)
         if braking.any():
             stop_room = room + v_lead * v_lead / (2.0 * np.maximum(b, 0.5))
-            stop = s.speed * s.speed / (2.0 * np.maximum(stop_room, 0.05))
+            stop = speed * speed / (2.0 * np.maximum(stop_room, 0.05))
             need = np.where(braking, np.maximum(need, stop), need)
     return need
 
 
 def steering_for_yaw_rate(yaw_rate: np.ndarray, speed: np.ndarray, length: np.ndarray) -> np.ndarray:
     """Front-wheel angle (rad) that gives ``yaw_rate`` (rad/s) in highway-env's bicycle model, within limits."""
-    sin_beta = np.clip(yaw_rate * 0.5 * length / np.maximum(speed, 1.0), -0.99, 0.99)
+    sin_beta = clip(yaw_rate * 0.5 * length / np.maximum(speed, 1.0), -0.99, 0.99)
     beta = np.arcsin(sin_beta)
-    return np.clip(np.arctan(2.0 * np.tan(beta)), -MAX_STEERING_RAD, MAX_STEERING_RAD)
+    return clip(np.arctan(2.0 * np.tan(beta)), -MAX_STEERING_RAD, MAX_STEERING_RAD)
 
 
 def lateral_yaw_rate(
@@ -183,7 +206,7 @@ def plan_profiles(plan: np.ndarray, heading_now: np.ndarray) -> dict[str, np.nda
     heading where the plan stands still), ``curvature`` (1/m, heading change to the next segment per metre) and
     ``accel`` (m/s^2, speed change to the next segment; 0 on the last).
     """
-    seg = np.diff(plan, axis=1) / PLAN_DT_S  # [R, 30, 2]
+    seg = (plan[:, 1:] - plan[:, :-1]) / PLAN_DT_S  # [R, 30, 2]
     speed = np.hypot(seg[..., 0], seg[..., 1])
     heading = np.where(speed > 0.5, np.arctan2(seg[..., 1], seg[..., 0]), heading_now[:, None])
     nxt = np.concatenate([heading[:, 1:], heading[:, -1:]], axis=1)
@@ -202,19 +225,20 @@ def track_plans(
     :func:`plan_profiles`); feedback: speed and position error along the track, heading error and lateral error.
     Returns accel [R] (m/s^2) and steering [R] (rad).
     """
-    plan = s.plan[rows]  # [R, 31, 2]
-    n_seg = plan.shape[1] - 1
+    n_seg = s.plan.shape[1] - 1
     tau = min(t_since_plan / PLAN_DT_S, n_seg - 1e-6)
     k = int(np.floor(tau))
     frac = tau - k
-    ref = plan[:, k] + frac * (plan[:, k + 1] - plan[:, k])
+    p0, p1 = s.plan[rows, k], s.plan[rows, k + 1]  # [R, 2] the plan points around the reference time
+    ref = p0 + frac * (p1 - p0)
     v_ref = profiles["speed"][:, k]
     h_ref = profiles["heading"][:, k]
-    c, sn = np.cos(s.heading[rows]), np.sin(s.heading[rows])
+    heading = s.heading[rows]
+    c, sn = np.cos(heading), np.sin(heading)
     ex, ey = ref[:, 0] - s.x[rows], ref[:, 1] - s.y[rows]
     speed = s.speed[rows]
     accel = profiles["accel"][:, k] + K_SPEED * (v_ref - speed) + K_POSITION * (ex * c + ey * sn)
-    yaw = lateral_yaw_rate(speed, wrap_angle(h_ref - s.heading[rows]), -ex * sn + ey * c, profiles["curvature"][:, k])
+    yaw = lateral_yaw_rate(speed, wrap_angle(h_ref - heading), -ex * sn + ey * c, profiles["curvature"][:, k])
     return accel, steering_for_yaw_rate(yaw, speed, s.length[rows])
 
 
@@ -225,7 +249,7 @@ def lane_keeping_steering(
     ``target_y`` [R] (m; NaN = the present lane) during an IDM lane change."""
     error = -s.lane_offset[rows]
     if target_y is not None:
-        error = np.where(np.isnan(target_y), error, np.clip(target_y - s.y[rows], -1.5, 1.5))
+        error = np.where(np.isnan(target_y), error, clip(target_y - s.y[rows], -1.5, 1.5))
     yaw = lateral_yaw_rate(s.speed[rows], wrap_angle(lane_heading - s.heading[rows]), error, np.zeros(len(rows)))
     return steering_for_yaw_rate(yaw, s.speed[rows], s.length[rows])
 
@@ -269,13 +293,17 @@ def mobil_targets(s: TrafficState, rows: np.ndarray, side_y: np.ndarray, own_acc
 
 def bicycle_step(s: TrafficState, rows: np.ndarray, dt: float) -> None:
     """Advance ``rows`` by ``dt`` seconds with their ``accel`` and ``steering`` (highway-env's bicycle model)."""
-    accel = np.clip(s.accel[rows], -MAX_BRAKE_MPS2, MAX_ACCEL_MPS2)
-    crashed = s.crashed[rows]
-    accel = np.where(crashed, -np.maximum(s.speed[rows], 0.0), accel)
-    steer = np.where(crashed, 0.0, np.clip(s.steering[rows], -MAX_STEERING_RAD, MAX_STEERING_RAD))
-    beta = np.arctan(0.5 * np.tan(steer))
     v = s.speed[rows]
-    s.x[rows] += v * np.cos(s.heading[rows] + beta) * dt
-    s.y[rows] += v * np.sin(s.heading[rows] + beta) * dt
-    s.heading[rows] = wrap_angle(s.heading[rows] + v * np.sin(beta) / (0.5 * s.length[rows]) * dt)
-    s.speed[rows] = np.clip(v + accel * dt, 0.0, MAX_SPEED_MPS)
+    heading = s.heading[rows]
+    accel = clip(s.accel[rows], -MAX_BRAKE_MPS2, MAX_ACCEL_MPS2)
+    steer = clip(s.steering[rows], -MAX_STEERING_RAD, MAX_STEERING_RAD)
+    crashed = s.crashed[rows]
+    if crashed.any():  # crashed vehicles brake to a stop with straight wheels
+        accel = np.where(crashed, -np.maximum(v, 0.0), accel)
+        steer = np.where(crashed, 0.0, steer)
+    beta = np.arctan(0.5 * np.tan(steer))
+    course = heading + beta
+    s.x[rows] += v * np.cos(course) * dt
+    s.y[rows] += v * np.sin(course) * dt
+    s.heading[rows] = wrap_angle(heading + v * np.sin(beta) / (0.5 * s.length[rows]) * dt)
+    s.speed[rows] = clip(v + accel * dt, 0.0, MAX_SPEED_MPS)

@@ -327,3 +327,30 @@ def test_gap_acceptance_is_bolder_for_aggressive_drivers():
     base.config["gap_acceptance"] = {**base.config["gap_acceptance"], "imposed_decel_mps2": 0.0, "horizon_s": 3.0}
     base.u_fixed[changer] = -3.0
     assert not base._gaps_accepted(np.array([changer]))[0]
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_array_road_neighbours_match_highway_env(env_id):
+    """ArrayRoad's neighbour search (array prefilter) gives highway-env's answer, also for vehicles at the edge of
+    its 1 m lane margin and on the merge road's sine lane."""
+    from highway_env.road.road import Road
+
+    env = make(env_id, vehicles_count=20, ego_vehicle_type="highway_env.vehicle.behavior.IDMVehicle")
+    rng = np.random.default_rng(0)
+    checked = 0
+    for seed in range(3):
+        env.reset(seed=seed)
+        s, road = env.state, env.road
+        lanes = list(env.lanes.index)
+        lane_y = np.array([road.network.get_lane(index).start[1] for index in lanes])
+        for _ in range(5):
+            s.y[1:] += rng.normal(0.0, 0.8, s.n - 1)
+            edge = rng.integers(1, s.n, 4)
+            s.y[edge] = rng.choice(lane_y, 4) + rng.choice([-3.0, 3.0, -3.0 + 1e-12, 3.0 - 1e-12], 4)
+            for vehicle in [env.vehicle, *env.bg_objects[:3]]:
+                for index in [*lanes, None]:
+                    ours = road.neighbour_vehicles(vehicle, index)
+                    theirs = Road.neighbour_vehicles(road, vehicle, index)
+                    assert ours[0] is theirs[0] and ours[1] is theirs[1]
+                    checked += 1
+    assert checked > 100
