@@ -33,6 +33,7 @@ import numpy as np
 from scipy import stats
 from tqdm import tqdm
 
+from agents.evaluation import wilson
 from benchmarks.report import header, publish
 from generators.atomic_io import atomic_write_json
 
@@ -100,11 +101,6 @@ def bootstrap_interval(terms: np.ndarray, seed: int) -> list[float]:
         return [float(terms.mean()), float(terms.mean())]
     res = stats.bootstrap((terms,), np.mean, confidence_level=0.95, method="percentile", rng=seed, n_resamples=4000)
     return [float(res.confidence_interval.low), float(res.confidence_interval.high)]
-
-
-def wilson(hits: int, n: int) -> list[float]:
-    ci = stats.binomtest(hits, n).proportion_ci(confidence_level=0.95, method="wilson")
-    return [float(ci.low), float(ci.high)]
 
 
 def estimate(reference: list[dict], proposal: list[dict], n: int, seed: int = 0) -> dict:
