@@ -41,6 +41,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv
 
 from generators.atomic_io import atomic_path, atomic_write_json
+from tae_env.config import json_dict_arg
 
 #: Episode events summed over a run (keys of ``episode_summary()``).
 COUNTED = ("ego_collision", "ego_at_fault", "near_miss", "adversary_at_fault", "adversary_background_collisions")
@@ -451,21 +452,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     return p
 
 
-def _json_dict(text: str | None, flag: str) -> dict[str, Any]:
-    if text is None:
-        return {}
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{flag} is not valid JSON ({exc})") from exc
-    if not isinstance(value, dict):
-        raise ValueError(f"{flag} must be a JSON dict, got {type(value).__name__}")
-    return value
-
-
 def run_from_args(args: argparse.Namespace) -> int:
     """Run ``train-adversary`` and print a summary; returns 0 (bad settings raise ``ValueError``)."""
-    weights = _json_dict(args.reward_weights, "--reward-weights")
+    weights = json_dict_arg(args.reward_weights, "--reward-weights")
     weights["realism"] = args.realism_weight
     config = AdversaryTrainConfig(
         out=args.out,
@@ -476,7 +465,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         n_envs=args.n_envs,
         n_steps=args.n_steps,
         env_id=args.env,
-        config=_json_dict(args.env_config, "--env-config"),
+        config=json_dict_arg(args.env_config, "--env-config"),
         reward_weights=weights,
         log_every=args.log_every,
         quiet=args.quiet,

@@ -44,7 +44,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Check
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor
 
 import tae_env
-from tae_env.config import BEHAVIOR_PROGRAMS, validate_config
+from tae_env.config import BEHAVIOR_PROGRAMS, json_dict_arg, validate_config
 
 ALGOS = ("ppo", "dqn")
 ALGO_CLASSES: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "dqn": DQN}
@@ -943,24 +943,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     return p
 
 
-def _parse_env_config(text: str | None) -> dict[str, Any]:
-    if text is None:
-        return {}
-    source = text
-    if not text.lstrip().startswith("{"):
-        path = Path(text)
-        if not path.is_file():
-            raise ValueError(f"--env-config {text!r} is neither a JSON dict nor a .json file")
-        source = path.read_text()
-    try:
-        value = json.loads(source)
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"--env-config is not valid JSON: {exc}") from exc
-    if not isinstance(value, dict):
-        raise ValueError(f"--env-config must be a JSON dict, got {type(value).__name__}")
-    return value
-
-
 def config_from_args(args: argparse.Namespace) -> TrainAgentConfig:
     """The :class:`TrainAgentConfig` of parsed ``train-agent`` arguments."""
     return TrainAgentConfig(
@@ -980,7 +962,7 @@ def config_from_args(args: argparse.Namespace) -> TrainAgentConfig:
         resume=args.resume,
         quiet=args.quiet,
         device=args.device,
-        config=_parse_env_config(args.env_config),
+        config=json_dict_arg(args.env_config, files=True),
     )
 
 

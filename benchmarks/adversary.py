@@ -38,6 +38,7 @@ import numpy as np
 from agents.adversary import AdversaryController, load_adversary
 from agents.evaluation import mean_ci, wilson
 from benchmarks.report import header, publish
+from tae_env.config import json_dict_arg
 
 MODES = ("sample", "scripted", "random", "adversary")
 #: Scripted cut-in: an adversary at most this far (m) ahead of the ego in an adjacent lane changes toward it.
@@ -209,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
         if any(other.get(key) != cfg.get(key) for key in ("k", "config", "env_id")):
             parser.error(f"{name} was trained with another k, env or env config than the first model")
     k = int(cfg.get("k", args.k))
-    env_config = cfg.get("config") if cfg else (json.loads(args.env_config) if args.env_config else {})
+    env_config = cfg.get("config") if cfg else json_dict_arg(args.env_config)
     modes = [m for m in (args.modes or MODES) if m != "adversary"]
     if args.modes is None or "adversary" in args.modes:
         if args.modes is not None and not runs:

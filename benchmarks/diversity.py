@@ -44,6 +44,7 @@ from tqdm import tqdm
 from benchmarks.report import header
 from generators.atomic_io import atomic_write_json
 from generators.evaluation import DPGMM_THRESHOLDS, dpgmm_cluster_counts
+from tae_env.config import json_dict_arg
 
 IDM_EGO = "highway_env.vehicle.behavior.IDMVehicle"
 WINDOW_STEPS = 30  # 3 s at 10 Hz, as generators.windows.FUTURE_STEPS
@@ -208,10 +209,7 @@ def run(args: argparse.Namespace, argv: list[str] | None = None, command: str | 
         raise ValueError(f"need --windows >= {MIN_DPGMM_WINDOWS} and --dpgmm-repeats >= 1")
     if args.stride_steps < 1 or args.warmup_s < 0:
         raise ValueError(f"need --stride-steps >= 1 and --warmup-s >= 0, got {args.stride_steps}, {args.warmup_s}")
-    try:
-        config = json.loads(args.env_config) if args.env_config else {}
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"--env-config is not valid JSON ({exc}); e.g. '{{\"vehicles_count\": 20}}'") from exc
+    config = json_dict_arg(args.env_config)
     for key in ("idm_share", "policy_frequency", "ego_vehicle_type"):
         if key in config:
             raise ValueError(f"--env-config may not set {key!r}: the benchmark sets it per traffic kind")

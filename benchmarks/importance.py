@@ -23,8 +23,6 @@ fewer episodes).
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -33,9 +31,10 @@ import numpy as np
 from scipy import stats
 from tqdm import tqdm
 
-from agents.evaluation import wilson
+from agents.evaluation import mean_ci, wilson
 from benchmarks.report import header, publish
 from generators.atomic_io import atomic_write_json
+from tae_env.config import json_dict_arg
 
 IDM_EGO = "highway_env.vehicle.behavior.IDMVehicle"
 EVENTS = ("collision", "any_collision", "ttc_below_2s")
@@ -88,13 +87,6 @@ def _run(tasks: list[tuple], workers: int, desc: str) -> list[dict]:
         return list(tqdm(pool.map(run_episode, tasks, chunksize=4), total=len(tasks), desc=desc))
 
 
-def mean_interval(terms: np.ndarray) -> list[float]:
-    """Student-t 95% interval of the mean of ``terms``."""
-    n = len(terms)
-    half = stats.t.ppf(0.975, n - 1) * terms.std(ddof=1) / math.sqrt(n) if n > 1 else float("nan")
-    return [float(terms.mean() - half), float(terms.mean() + half)]
-
-
 def bootstrap_interval(terms: np.ndarray, seed: int) -> list[float]:
     """Percentile bootstrap 95% interval of the mean of ``terms`` (seeded)."""
     if terms.std() == 0.0:
@@ -119,7 +111,7 @@ def estimate(reference: list[dict], proposal: list[dict], n: int, seed: int = 0)
         hit = np.array([r[ev] for r in proposal], dtype=float)
         terms = w * hit
         p_ref = float(ref.mean())
-        ci_is = mean_interval(terms)
+        ci_is = mean_ci(terms)
         var_naive = p_ref * (1.0 - p_ref)
         var_is = float(terms.var(ddof=1))
         out[ev] = {
@@ -147,10 +139,7 @@ def run(args: argparse.Namespace, argv: list[str] | None = None, command: str | 
         )
     if args.shift <= 0.0:
         raise ValueError(f"--shift must be > 0 (sigma toward aggressive), got {args.shift}")
-    try:
-        config = json.loads(args.env_config) if args.env_config else {}
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"--env-config is not valid JSON ({exc}); e.g. '{{\"vehicles_count\": 20}}'") from exc
+    config = json_dict_arg(args.env_config)
     tilted = "all" if args.tilted == "all" else int(args.tilted)
     t0 = time.perf_counter()
     ref_tasks = [(args.env, 0.0, args.seed + i, config, tilted) for i in range(args.reference_episodes)]

@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from generators.atomic_io import atomic_path, atomic_write_bytes
+from tae_env.config import json_dict_arg
 
 FORMAT = "tae-stress-sweep/1"
 DEFAULT_OFFSETS = (-3.0, -2.0, -1.0, 0.0, 0.5, 1.0, 1.5)
@@ -807,10 +808,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> SweepConfig:
-    try:
-        env_config = json.loads(args.env_config) if args.env_config else {}
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"--env-config is not valid JSON ({exc}); e.g. '{{\"vehicles_count\": 30}}'") from exc
+    env_config = json_dict_arg(args.env_config)
     affected: Any = args.switch_affected
     if affected != "all":
         try:

@@ -8,6 +8,8 @@ import os
 import sys
 from pathlib import Path
 
+from tae_env.config import json_dict_arg
+
 
 def _print_stats(manifest: dict) -> None:
     """Print a dataset's statistics as a short markdown summary."""
@@ -170,10 +172,7 @@ def _cmd_eval_agent(args: argparse.Namespace) -> int:
             behavior["intention"] = args.intention
     elif args.offset is not None or args.intention is not None:
         raise ValueError("--offset and --intention need --behavior sweep")
-    try:
-        env_config = json.loads(args.env_config) if args.env_config else {}
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"--env-config is not valid JSON ({exc}); e.g. '{{\"idm_share\": 1.0}}'") from exc
+    env_config = json_dict_arg(args.env_config)
     config = AgentEvalConfig(
         policy=args.policy, env=args.env, behavior=behavior, episodes=args.episodes, seed=args.seed, config=env_config
     )
@@ -205,17 +204,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_bench_importance(args: argparse.Namespace) -> int:
-    from benchmarks.importance import run
-
-    run(args, command="tae-stress " + " ".join(sys.argv[1:]))
-    return 0
-
-
-def _cmd_bench_diversity(args: argparse.Namespace) -> int:
-    from benchmarks.diversity import run
-
-    run(args, command="tae-stress " + " ".join(sys.argv[1:]))
+def _cmd_benchmark(args: argparse.Namespace) -> int:
+    """Run the ``benchmarks`` module a ``bench`` subcommand was registered with (its ``run(args, command=...)``)."""
+    args.benchmark.run(args, command="tae-stress " + " ".join(sys.argv[1:]))
     return 0
 
 
@@ -477,27 +468,29 @@ def build_parser() -> argparse.ArgumentParser:
     add_throughput_arguments(tp)
     tp.set_defaults(func=_cmd_bench_throughput)
 
-    from benchmarks.importance import __doc__ as importance_doc
-    from benchmarks.importance import add_arguments as add_importance_arguments
+    import benchmarks.diversity
+    import benchmarks.importance
 
-    imp = bsub.add_parser(
-        "importance",
-        help="importance-sampled naturalistic collision rate against naive Monte Carlo",
-        description=" ".join(p.replace("``", "").replace("\n", " ") for p in importance_doc.split("\n\n")[:3]),
-    )
-    add_importance_arguments(imp)
-    imp.set_defaults(func=_cmd_bench_importance)
-
-    from benchmarks.diversity import __doc__ as diversity_doc
-    from benchmarks.diversity import add_arguments as add_diversity_arguments
-
-    div = bsub.add_parser(
-        "diversity",
-        help="closed-loop generation diversity: DPGMM clusters of realized 3 s trajectories, TAE against IDM traffic",
-        description=" ".join(p.replace("``", "").replace("\n", " ") for p in diversity_doc.split("\n\n")[:2]),
-    )
-    add_diversity_arguments(div)
-    div.set_defaults(func=_cmd_bench_diversity)
+    for name, module, help_text, paragraphs in (
+        (
+            "importance",
+            benchmarks.importance,
+            "importance-sampled naturalistic collision rate against naive Monte Carlo",
+            3,
+        ),
+        (
+            "diversity",
+            benchmarks.diversity,
+            "closed-loop generation diversity: DPGMM clusters of realized 3 s trajectories, TAE against IDM traffic",
+            2,
+        ),
+    ):
+        doc = module.__doc__.split("\n\n")[:paragraphs]
+        bp = bsub.add_parser(
+            name, help=help_text, description=" ".join(p.replace("``", "").replace("\n", " ") for p in doc)
+        )
+        module.add_arguments(bp)
+        bp.set_defaults(func=_cmd_benchmark, benchmark=module)
     return parser
 
 

@@ -8,8 +8,10 @@ this project's own. Unlike highway-env, it is closed: an unknown key, a wrong ty
 from __future__ import annotations
 
 import copy
+import json
 import math
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 #: Programs that set the behavior latents of the background vehicles each episode.
@@ -91,6 +93,27 @@ def default_config(scenario: str) -> dict[str, Any]:
             }
         )
     return cfg
+
+
+def json_dict_arg(text: str | None, flag: str = "--env-config", files: bool = False) -> dict[str, Any]:
+    """The JSON object of a command-line option (None = ``{}``); with ``files``, text that does not start with
+    ``{`` is the path of a .json file. Bad input raises ``ValueError`` naming ``flag``."""
+    if text is None or text == "":
+        return {}
+    source = text
+    if files and not text.lstrip().startswith("{"):
+        path = Path(text)
+        if not path.is_file():
+            raise ValueError(f"{flag} {text!r} is neither a JSON dict nor a .json file")
+        source = path.read_text()
+    try:
+        value = json.loads(source)
+    except json.JSONDecodeError as exc:
+        example = " e.g. '{\"vehicles_count\": 20}'" if flag == "--env-config" else ""
+        raise ValueError(f"{flag} is not valid JSON ({exc});{example}") from exc
+    if not isinstance(value, dict):
+        raise ValueError(f"{flag} must be a JSON dict, got {type(value).__name__}")
+    return value
 
 
 def _fail(key: str, value: Any, allowed: str) -> ValueError:

@@ -232,7 +232,7 @@ class _TAEStress:
         gap = np.maximum(tau * speed_all, 12.0) / cfg["vehicles_density"]
         xs = np.full(n_bg + 1, np.nan)
         for c, chain in enumerate(chains):
-            members = self._queue_members(chains, chain_of, ego_chain, c)
+            members = self._queue_members(chain_of, ego_chain, c)
             x = lt.x_start[chain[0]] + 10.0 + jitter[c]
             end = lt.x_end[chain[-1]] - 80.0
             for m in members:
@@ -307,7 +307,7 @@ class _TAEStress:
         self.road.state = s
         self.bg_rows = np.arange(1, len(rows))
 
-    def _queue_members(self, chains: list, chain_of: np.ndarray, ego_chain: int, c: int) -> list[int]:
+    def _queue_members(self, chain_of: np.ndarray, ego_chain: int, c: int) -> list[int]:
         """Vehicle ids (0 = ego, background i + 1) of chain ``c``'s spawn queue, from the back."""
         members = list(np.flatnonzero(chain_of == c) + 1)
         if c == ego_chain:
@@ -326,7 +326,7 @@ class _TAEStress:
         nominal = np.zeros(len(chain_of) + 1)
         lane_apart = np.zeros(len(chain_of) + 1)
         for c, chain in enumerate(chains):
-            members = self._queue_members(chains, chain_of, ego_chain, c)
+            members = self._queue_members(chain_of, ego_chain, c)
             nominal[members] = self.lanes.x_start[chain[0]] + jitter[c] + gap * np.arange(len(members))
             lane_apart[members] = abs(c - ego_chain)
         dist = np.abs(nominal[1:] - nominal[0]) + 5.0 * lane_apart[1:]
