@@ -78,6 +78,7 @@ def default_config(scenario: str) -> dict[str, Any]:
         "collision_penalty": 1.0,  # subtracted from the reward on the step the ego crashes
         "risky_distance": 0.5,  # m, outline distance under which the ego's situation counts as risky
         "gap_acceptance": dict(DEFAULT_GAP_ACCEPTANCE),  # lane-change gaps: max(min_gap_m, fraction*tau*v)
+        "reaction_time_s": 0.0,  # s a TAE driver takes from a danger to emergency braking (0 = at once)
         "show_plans": False,  # draw the TAE plans in rgb_array frames
         "torch_threads": 1,  # torch intra-op threads set at construction; None leaves torch's setting alone
     }
@@ -241,6 +242,7 @@ def validate_config(config: Mapping[str, Any] | None, scenario: str) -> dict[str
     if abs(frames - round(frames)) > 1e-9:
         raise _fail("replan_interval", interval, f"a multiple of the simulation step 1/{sim} s, at most 3 s")
     _number("idm_share", cfg["idm_share"], 0.0, 1.0)
+    _number("reaction_time_s", cfg["reaction_time_s"], 0.0, 3.0)
     if cfg["ego_vehicle_type"] is not None and not isinstance(cfg["ego_vehicle_type"], str):
         raise _fail(
             "ego_vehicle_type",

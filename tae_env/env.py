@@ -282,6 +282,7 @@ class _TAEStress:
         self.lane_centre_y, self.lane_heading = centre, lane_heading
         self.lead, self.lead_gap = traffic.leaders(s, self._leader_reach)
         self.plan_fallback = np.zeros(n, dtype=np.int64)
+        self.danger_since = np.full(n, np.inf)  # s: when each driver's emergency started (inf = none)
         self.idm_target_y = np.full(n, np.nan)  # lane-centre y an IDM vehicle is changing to (NaN = none)
         self.last_lane_change = np.full(n, -np.inf)
         self.history = HistoryBuffer(n)
@@ -755,6 +756,16 @@ class _TAEStress:
             )
             need = traffic.required_deceleration(s, lead, gap, lead_accel=applied, rows=tracked)
             brake = need > EMERGENCY_DECEL_MPS2
+            react = self.config["reaction_time_s"]
+            if react > 0.0:
+                # a driver brakes only ``reaction_time_s`` after the danger began; it ends when the braking it
+                # needs falls under half the emergency level
+                now = self.frame * dt
+                since = self.danger_since[tracked]
+                since = np.where(brake & np.isinf(since), now, since)
+                since = np.where(need < 0.5 * EMERGENCY_DECEL_MPS2, np.inf, since)
+                self.danger_since[tracked] = since
+                brake &= now - since >= react - 1e-9
             if brake.any():
                 rows = tracked[brake]
                 s.accel[rows] = np.minimum(s.accel[rows], -need[brake])
@@ -1036,7 +1047,9 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
     harder than ``imposed_decel_mps2 * (tau_median / tau) ** decel_exponent`` m/s^2 (MOBIL's safety criterion, bolder
     for aggressive drivers: 1 m/s^2 at the median headway, 5.8 at 0.645 times it); a change whose gap closes before it
     reaches the lane boundary is given up; ``imposed_decel_mps2 = 0`` uses the gaps projected over ``horizon_s``
-    at the present speeds instead), show_plans, torch_threads. Unknown keys and bad values raise ``ValueError``.
+    at the present speeds instead), reaction_time_s (0 s: a TAE driver who needs emergency braking brakes that many
+    seconds after the danger began; the danger ends when the braking needed falls under half the 3 m/s^2 level),
+    show_plans, torch_threads. Unknown keys and bad values raise ``ValueError``.
 
     Programs: ``sample`` draws each vehicle's aggressiveness from the prior and its intention from the training
     data's class frequencies (with ``shift`` s, the background draws come from N(-s, 1) instead of the prior

@@ -354,3 +354,31 @@ def test_array_road_neighbours_match_highway_env(env_id):
                     assert ours[0] is theirs[0] and ours[1] is theirs[1]
                     checked += 1
     assert checked > 100
+
+
+@pytest.mark.parametrize("reaction", [0.0, 0.5])
+def test_emergency_braking_waits_for_the_reaction_time(reaction):
+    """A TAE driver closing fast on a slow leader brakes at once, or ``reaction_time_s`` after the danger began."""
+    env = make("TAE-Stress-v0", vehicles_count=3, lanes_count=2, reaction_time_s=reaction)
+    env.reset(seed=0)
+    base = env.unwrapped
+    s = base.state
+    follower, leader, other = (int(r) for r in base.bg_rows[:3])
+    s.x[0], s.y[0] = 5.0, 0.0
+    s.x[leader], s.y[leader], s.speed[leader] = 400.0, 4.0, 10.0
+    s.x[follower], s.y[follower], s.speed[follower] = (
+        400.0 - 0.5 * (s.length[leader] + s.length[follower]) - 20.0,
+        4.0,
+        25.0,
+    )
+    s.heading[[leader, follower]] = 0.0
+    s.x[other] = 900.0
+    first = None
+    for frame in range(8):
+        base._update_lanes()
+        before = base.metrics.fallbacks["emergency_braking"]
+        base._step_background(0.1)
+        base.frame += 1
+        if first is None and base.metrics.fallbacks["emergency_braking"] > before:
+            first = frame
+    assert first == round(reaction / 0.1)
