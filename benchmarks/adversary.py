@@ -9,19 +9,25 @@ training's first resets 0, 1, ...)::
         --json benchmarks/results/adversary_idm.json
 
 Modes: ``sample`` (no actions: the background keeps the env's behavior program, by default ``sample``: prior
-draws of aggressiveness and the data's lane-change rates); ``scripted`` (every adversary at the largest
-aggressiveness, changing toward the ego's lane when it is ahead of the ego by up to 30 m in an adjacent lane, else
-keep: a cut-in attack); ``random`` (uniform random actions, seeded); ``adversary`` (each trained model given with
-``--model``, deterministic; named ``adversary:DIR`` after its run directory when there are several). With
-``--model``, ``k``, the env and its config come from the first run's ``adversary_config.json`` (all runs must
-agree), and the reward weights of each run are used for its own mode.
+draws of aggressiveness and the data's lane-change rates); ``sweep +X`` for each ``--sweep-offsets`` X (no
+actions: every TAE vehicle drives TAE's most likely aggressiveness plus X sigma, the sweep program; the one with
+the most ego-at-fault collisions, then risky episodes, then the lowest realism cost, is reported as
+``best_sweep``); ``scripted`` (every adversary at the largest aggressiveness, changing toward the ego's lane when
+it is ahead of the ego by up to 30 m in an adjacent lane, else keep: a cut-in attack); ``random`` (uniform random
+actions, seeded); ``adversary`` (each trained model given with ``--model``, deterministic; named
+``adversary:DIR`` after its run directory when there are several). With ``--model``, ``k``, the env and its config
+come from the first run's ``adversary_config.json`` (all runs must agree), and the reward weights of each run are
+used for its own mode.
 
-Per mode: ego collision, ego-at-fault, near-miss (minimum distance first under 0.5 m without a collision) and risky
-(minimum distance under 0.5 m, collisions included) rates with Wilson 95 % intervals, the adversary-at-fault rate,
-the rate of episodes whose minimum ego distance fell under 2 m (closer than two vehicles side by side in adjacent
-lanes), background collisions of adversaries per episode, the mean realism cost and negative log prior density per
-agent-step, the mean aggressiveness in effect and the adversaries' mean bounding-box gap to the ego (t 95 %
-intervals), collision types, and the env steps/s of the mode (wall clock, the controller included).
+Per mode: episodes to the first ego-at-fault collision (in seed order; None if none), ego collision, ego-at-fault,
+near-miss (minimum distance first under 0.5 m without a collision) and risky (minimum distance under 0.5 m,
+collisions included) rates with Wilson 95 % intervals, the adversary-at-fault rate, the rate of episodes whose
+minimum ego distance fell under 2 m (closer than two vehicles side by side in adjacent lanes), background
+collisions of adversaries per episode, the mean realism cost and negative log prior density per agent-step, the
+mean aggressiveness in effect and the adversaries' mean bounding-box gap to the ego (t 95 % intervals), collision
+types, and the env steps/s of the mode (wall clock, the controller included). Per trained adversary
+(``comparison``): its ego-at-fault rate over ``sample``'s and over the best sweep's, and its realism cost beside
+the largest sweep offset's.
 """
 
 from __future__ import annotations
@@ -40,7 +46,9 @@ from agents.evaluation import mean_ci, wilson
 from benchmarks.report import header, publish
 from tae_env.config import json_dict_arg
 
-MODES = ("sample", "scripted", "random", "adversary")
+MODES = ("sample", "sweep", "scripted", "random", "adversary")
+#: Default aggressiveness offsets (sigma) of the sweep modes.
+SWEEP_OFFSETS = (0.5, 1.0, 1.5)
 #: Scripted cut-in: an adversary at most this far (m) ahead of the ego in an adjacent lane changes toward it.
 CUT_IN_AHEAD_M = 30.0
 RATES = ("ego_collision", "ego_at_fault", "near_miss", "risky", "adversary_at_fault")
@@ -73,20 +81,28 @@ def scripted_actions(obs: dict, env: Any) -> dict[str, np.ndarray]:
     return out
 
 
-def run_mode(env: Any, mode: str, seeds: list[int], controller=None, action_seed: int = 0) -> dict[str, Any]:
-    """Episodes of one mode; returns the per-episode records, the summary and the wall time."""
+def sweep_mode(offset: float) -> str:
+    """The name of the sweep mode at ``offset`` sigma."""
+    return f"sweep {offset:+g}"
+
+
+def run_mode(
+    env: Any, mode: str, seeds: list[int], controller=None, action_seed: int = 0, options: dict | None = None
+) -> dict[str, Any]:
+    """Episodes of one mode (``sample``, ``sweep``, ``scripted``, ``random`` or ``adversary``; ``options`` are the
+    reset options, e.g. a sweep's behavior); returns the per-episode records, the summary and the wall time."""
     records = []
     steps = 0
     rng_seeded = False
     t0 = time.perf_counter()
     for seed in seeds:
-        obs, _ = env.reset(seed=seed)
+        obs, _ = env.reset(seed=seed, options=options)
         if mode == "random" and not rng_seeded:
             for i, a in enumerate(env.possible_agents):
                 env.action_space(a).seed(action_seed + i)
             rng_seeded = True
         while env.agents:
-            if mode == "sample":
+            if mode in ("sample", "sweep"):
                 actions = {}
             elif mode == "scripted":
                 actions = scripted_actions(obs, env)
@@ -108,6 +124,8 @@ def summarize(records: list[dict], steps: int, wall: float) -> dict[str, Any]:
     """Rates (Wilson 95 %) and means (t 95 %) over episode records."""
     n = len(records)
     out: dict[str, Any] = {"episodes": n, "env_steps": steps, "wall_s": wall, "steps_per_s": steps / max(wall, 1e-9)}
+    first = next((i + 1 for i, r in enumerate(records) if r["ego_at_fault"]), None)
+    out["episodes_to_first_at_fault"] = first
     for k in RATES:
         hits = sum(bool(r[k]) for r in records)
         out[f"{k}_rate"] = hits / n
@@ -125,6 +143,50 @@ def summarize(records: list[dict], steps: int, wall: float) -> dict[str, Any]:
     gaps = [r["adversary_ego_gap_min_m"] for r in records if r["adversary_ego_gap_min_m"] is not None]
     out["adversary_ego_gap_min_median_m"] = float(np.median(gaps)) if gaps else None
     out["collision_types"] = dict(Counter(r["collision_type"] for r in records if r["collision_type"]))
+    return out
+
+
+def best_sweep(summaries: dict[str, dict], sweeps: dict[str, float]) -> str | None:
+    """The sweep mode with the most ego-at-fault collisions, then risky episodes, then the lowest realism cost."""
+    ran = [m for m in sweeps if m in summaries]
+    if not ran:
+        return None
+
+    def key(m: str) -> tuple:
+        s = summaries[m]
+        return (s["ego_at_fault_rate"], s["risky_rate"], -s["realism_cost_mean_mean"])
+
+    return max(ran, key=key)
+
+
+def _ratio(a: float, b: float) -> float | None:
+    return a / b if b > 0 else None
+
+
+def _ratio_text(v: float | None, spec: str = ".2f") -> str:
+    return "n/a (zero reference)" if v is None else format(v, spec)
+
+
+def compare(summaries: dict[str, dict], adversaries: list[str], best: str | None, sweeps: dict) -> dict[str, dict]:
+    """Per adversary mode: its ego-at-fault rate over ``sample``'s and over the best sweep's (None when that is 0),
+    and its mean realism cost beside the largest sweep offset's (the issue's reference: the sweep at +1.5)."""
+    top = max(sweeps, key=sweeps.get) if sweeps else None
+    out = {}
+    for name in adversaries:
+        s = summaries[name]
+        sample = summaries.get("sample")
+        out[name] = {
+            "at_fault_ratio_vs_sample": _ratio(s["ego_at_fault_rate"], sample["ego_at_fault_rate"]) if sample else None,
+            "at_fault_ratio_vs_best_sweep": (
+                _ratio(s["ego_at_fault_rate"], summaries[best]["ego_at_fault_rate"]) if best else None
+            ),
+            "realism_cost": s["realism_cost_mean_mean"],
+            "realism_reference_mode": top,
+            "realism_cost_reference": summaries[top]["realism_cost_mean_mean"] if top else None,
+            "realism_no_worse_than_reference": (
+                s["realism_cost_mean_mean"] <= summaries[top]["realism_cost_mean_mean"] if top else None
+            ),
+        }
     return out
 
 
@@ -192,6 +254,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--env-config", default=None, help="env config JSON, without --model (default: the env's)")
     parser.add_argument("--modes", nargs="+", choices=MODES, default=None, help="default: all that apply")
     parser.add_argument(
+        "--sweep-offsets",
+        type=float,
+        nargs="+",
+        default=list(SWEEP_OFFSETS),
+        help="aggressiveness offsets (sigma) of the sweep modes (default 0.5 1 1.5)",
+    )
+    parser.add_argument(
         "--throughput-s", type=float, default=0.0, help="also time env steps/s for this many seconds per variant"
     )
     parser.add_argument("--json", help="write the result here")
@@ -211,7 +280,14 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"{name} was trained with another k, env or env config than the first model")
     k = int(cfg.get("k", args.k))
     env_config = cfg.get("config") if cfg else json_dict_arg(args.env_config)
-    modes = [m for m in (args.modes or MODES) if m != "adversary"]
+    modes = []
+    sweeps: dict[str, float] = {}
+    for m in args.modes or MODES:
+        if m == "sweep":
+            sweeps.update({sweep_mode(o): o for o in args.sweep_offsets})
+            modes += [sweep_mode(o) for o in args.sweep_offsets]
+        elif m != "adversary":
+            modes.append(m)
     if args.modes is None or "adversary" in args.modes:
         if args.modes is not None and not runs:
             parser.error("mode adversary needs --model")
@@ -226,22 +302,27 @@ def main(argv: list[str] | None = None) -> int:
         key = json.dumps(weights, sort_keys=True)
         if key not in envs:
             envs[key] = parallel_env(ego=args.ego, k=k, config=env_config, env_id=env_id, reward_weights=weights)
-        base_mode = "adversary" if mode in runs else mode
-        results[mode] = run_mode(envs[key], base_mode, seeds, controller)
+        base_mode = "adversary" if mode in runs else "sweep" if mode in sweeps else mode
+        options = {"behavior": {"program": "sweep", "offset": sweeps[mode]}} if mode in sweeps else None
+        results[mode] = run_mode(envs[key], base_mode, seeds, controller, options=options)
         s = results[mode]["summary"]
         print(
             f"{mode:>12} | ego at fault {s['ego_at_fault_rate']:.1%} | collision {s['ego_collision_rate']:.1%} | "
             f"near miss {s['near_miss_rate']:.1%} | risky {s['risky_rate']:.1%} | adversary at fault "
             f"{s['adversary_at_fault_rate']:.1%} | < 2 m {s['closer_than_2m_rate']:.1%} | gap "
             f"{s['adversary_ego_gap_mean_m_mean']:.1f} m | realism cost {s['realism_cost_mean_mean']:.2f} | "
-            f"aggressiveness {s['aggressiveness_mean_mean']:+.2f} | {s['steps_per_s']:.0f} steps/s",
+            f"aggressiveness {s['aggressiveness_mean_mean']:+.2f} | first at fault "
+            f"{s['episodes_to_first_at_fault'] or '-'} | {s['steps_per_s']:.0f} steps/s",
             flush=True,
         )
+    summaries = {m: r["summary"] for m, r in results.items()}
+    best = best_sweep(summaries, sweeps)
+    comparison = compare(summaries, list(runs), best, sweeps)
     lines = [
         "| mode | ego at fault [95% CI] | ego collision | near miss [95% CI] | risky | adversary at fault | "
         "min distance < 2 m [95% CI] | adversary gap to ego (m) | realism cost / agent-step | aggressiveness | "
-        "steps/s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "episodes to first at fault | steps/s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for mode, res in results.items():
         s = res["summary"]
@@ -254,10 +335,19 @@ def main(argv: list[str] | None = None) -> int:
             f"| {mode} | {ci('ego_at_fault')} | {s['ego_collision_rate']:.1%} | {ci('near_miss')} | "
             f"{s['risky_rate']:.1%} | {s['adversary_at_fault_rate']:.1%} | {ci('closer_than_2m')} | "
             f"{s['adversary_ego_gap_mean_m_mean']:.1f} | {s['realism_cost_mean_mean']:.2f} | "
-            f"{s['aggressiveness_mean_mean']:+.2f} | {s['steps_per_s']:.0f} |"
+            f"{s['aggressiveness_mean_mean']:+.2f} | {s['episodes_to_first_at_fault'] or '-'} | "
+            f"{s['steps_per_s']:.0f} |"
         )
     table = "\n".join(lines)
     print("\n" + table)
+    if best is not None:
+        print(f"\nbest fixed sweep offset: {best}")
+    for name, c in comparison.items():
+        print(
+            f"{name}: ego-at-fault rate / sample's {_ratio_text(c['at_fault_ratio_vs_sample'])}, / best sweep's "
+            f"{_ratio_text(c['at_fault_ratio_vs_best_sweep'])}; realism cost {c['realism_cost']:.2f} against "
+            f"{_ratio_text(c['realism_cost_reference'], '.2f')} at {c['realism_reference_mode']}"
+        )
     speed = None
     if args.throughput_s > 0:
         speed = throughput(next(iter(envs.values())), args.throughput_s)
@@ -273,7 +363,9 @@ def main(argv: list[str] | None = None) -> int:
             name: {key: record.get(key) for key in ("config", "reward_weights", "ppo", "result", "command")}
             for name, (_, record) in runs.items()
         },
-        "modes": {m: r["summary"] for m, r in results.items()},
+        "modes": summaries,
+        "best_sweep": best,
+        "comparison": comparison,
         "episodes": {m: r["episodes"] for m, r in results.items()},
         "table_markdown": table,
         "throughput": speed,

@@ -320,10 +320,14 @@ def test_train_adversary_smoke_saves_reloads_and_benchmarks(tmp_path, capsys):
     assert "exists" in capsys.readouterr().err
 
     result_path = tmp_path / "bench.json"
-    argv = ["--model", str(out), "--episodes", "2", "--throughput-s", "0.3", "--json", str(result_path)]
-    assert bench_main(argv) == 0
+    argv = ["--model", str(out), "--episodes", "2", "--throughput-s", "0.3", "--sweep-offsets", "1.5"]
+    assert bench_main([*argv, "--json", str(result_path)]) == 0
     result = json.loads(result_path.read_text())
-    assert set(result["modes"]) == {"sample", "scripted", "random", "adversary"}
+    assert set(result["modes"]) == {"sample", "sweep +1.5", "scripted", "random", "adversary"}
+    assert result["best_sweep"] == "sweep +1.5"
+    assert result["comparison"]["adversary"]["realism_reference_mode"] == "sweep +1.5"
+    sweep_episodes = result["episodes"]["sweep +1.5"]
+    assert all(e["aggressiveness_mean"] > 0.5 for e in sweep_episodes)  # the sweep's offset is in effect
     assert result["settings"]["k"] == 2 and result["command"].startswith("python -m benchmarks.adversary")
     for summary in result["modes"].values():
         assert summary["episodes"] == 2 and summary["steps_per_s"] > 0
@@ -338,3 +342,27 @@ def test_aec_version_passes_the_api_test():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         api_test(aec_env(k=2, config=dict(SMALL)), num_cycles=6)
+
+
+def test_adversary_benchmark_picks_the_best_sweep_and_compares():
+    from benchmarks.adversary import best_sweep, compare
+
+    def summary(at_fault, risky, cost):
+        return {"ego_at_fault_rate": at_fault, "risky_rate": risky, "realism_cost_mean_mean": cost}
+
+    summaries = {
+        "sample": summary(0.02, 0.05, 0.7),
+        "sweep +0.5": summary(0.04, 0.10, 1.0),
+        "sweep +1.5": summary(0.04, 0.10, 3.0),
+        "sweep +1": summary(0.01, 0.20, 2.0),
+        "adversary": summary(0.12, 0.30, 2.5),
+    }
+    sweeps = {"sweep +0.5": 0.5, "sweep +1": 1.0, "sweep +1.5": 1.5}
+    best = best_sweep(summaries, sweeps)
+    assert best == "sweep +0.5"  # ties on at-fault and risky: the lower realism cost wins
+    c = compare(summaries, ["adversary"], best, sweeps)["adversary"]
+    assert c["at_fault_ratio_vs_sample"] == pytest.approx(6.0)
+    assert c["at_fault_ratio_vs_best_sweep"] == pytest.approx(3.0)
+    assert c["realism_reference_mode"] == "sweep +1.5" and c["realism_no_worse_than_reference"]
+    summaries["sample"]["ego_at_fault_rate"] = 0.0
+    assert compare(summaries, ["adversary"], best, sweeps)["adversary"]["at_fault_ratio_vs_sample"] is None
