@@ -3,12 +3,16 @@
 The IDM traffic is TAE-Stress-v0 with ``idm_share`` 1: the same road, density and frequencies, with every
 background vehicle driven by highway-env's IDM+MOBIL model (array implementation).
 
-    tae-stress train-agent --algo ppo --env TAE-Stress-v0 --env-config '{"idm_share": 1.0}' --timesteps 30000 \\
-        --seed 0 --eval-freq 10000 --eval-episodes 5 --out runs/ppo-idm
-    tae-stress train-agent --algo ppo --env TAE-Stress-v0 --behavior sample --curriculum --timesteps 30000 \\
-        --seed 0 --eval-freq 10000 --eval-episodes 5 --out runs/ppo-tae
+    tae-stress train-agent --algo ppo --env TAE-Stress-v0 --env-config '{"idm_share": 1.0}' --timesteps 80000 \\
+        --seed 0 --eval-freq 20000 --eval-episodes 5 --out runs/ppo-idm
+    tae-stress train-agent --algo ppo --env TAE-Stress-v0 --behavior sample --curriculum --timesteps 80000 \\
+        --seed 0 --eval-freq 20000 --eval-episodes 5 --out runs/ppo-tae
     python -m benchmarks.ego_experiment --policies runs/ppo-idm/model.zip runs/ppo-tae/model.zip idm \\
-        --episodes 50 --json benchmarks/results/ego_experiment.json
+        --episodes 50 --json benchmarks/results/ego_experiment_80k.json
+
+Then the same two train-agent commands with ``--timesteps 200000 --resume`` continue both runs, and
+``--policies runs/ppo-idm/model.zip runs/ppo-tae/model.zip --json benchmarks/results/ego_experiment_200k.json``
+evaluates them again.
 """
 
 from __future__ import annotations
