@@ -11,7 +11,8 @@ Per setting: collision, at-fault and risky (minimum distance < 0.5 m) rates with
 50% quantiles of the episodes' minimum time-to-collision; against offset 0 (as Table II of the TAE paper) the
 absolute difference p - p0 and the relative change (p - p0) / p0 ("n/a" when p0 = 0) of the risky and collision
 rates; quantiles, differences and relative changes with 95% percentile intervals of a paired bootstrap over seeds
-(scipy.stats.bootstrap, seeded). Prints a markdown table and writes, under ``--out``, ``sweep.jsonl`` (the
+(scipy.stats.bootstrap, seeded); the TAE vehicles' mean realized headway and the share of episodes with a
+background-vs-background collision. Prints a markdown table and writes, under ``--out``, ``sweep.jsonl`` (the
 results file), ``sweep.json`` (summary and every episode), ``sweep.csv`` (one row per setting) and ``sweep.png``
 (risky and collision rate against the offset).
 
@@ -539,8 +540,9 @@ def markdown_table(rows: list[dict]) -> str:
     """The per-setting table (rates with Wilson 95% intervals, the rest with paired-bootstrap 95% intervals)."""
     lines = [
         "| setting | episodes | collision | at fault | risky | min TTC q10 (s) | min TTC q50 (s) | risky p - p0 | "
-        "risky (p - p0) / p0 | collision p - p0 | collision (p - p0) / p0 | mean headway (s) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "risky (p - p0) / p0 | collision p - p0 | collision (p - p0) / p0 | mean headway (s) | "
+        "background collisions |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         cells = [
@@ -557,6 +559,7 @@ def markdown_table(rows: list[dict]) -> str:
             cells.append(_interval(r[f"{k}_abs_change"], r[f"{k}_abs_change_ci95"], "+.1f", 100, " pp"))
             cells.append(_interval(r[f"{k}_rel_change"], r[f"{k}_rel_change_ci95"], "+.0f", 100, "%"))
         cells.append(_interval(r["mean_time_headway_s"], None, ".2f"))
+        cells.append(_interval(r["background_collision_episode_rate"], None, ".0f", 100, "%"))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -203,4 +203,7 @@ def test_changes_against_offset_0_and_their_intervals():
     assert json.dumps(summarize(config, records)) == text and "NaN" not in text  # seeded bootstrap
     table = markdown_table(list(rows.values()))
     assert "| offset +1 | 20 | 40.0% [" in table and "+100% [" in table and "| n/a |" in table and "inf" in table
+    lines = table.splitlines()
+    assert lines[0].endswith("| background collisions |")
+    assert {line.count("|") for line in lines} == {lines[0].count("|")}  # every row has every column
     assert "n/a" in csv_text(list(rows.values()))
