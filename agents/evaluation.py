@@ -141,6 +141,14 @@ def wilson(successes: int, n: int) -> list[float]:
     return [float(ci.low), float(ci.high)]
 
 
+def rate_text(record: dict, key: str) -> str:
+    """``record[key_rate]`` with its ``key_rate_ci95`` Wilson interval as ``12.3% [4.5%, 25.6%]`` (``n/a`` if None)."""
+    if record.get(f"{key}_rate") is None:
+        return "n/a"
+    lo, hi = record[f"{key}_rate_ci95"]
+    return f"{record[f'{key}_rate']:.1%} [{lo:.1%}, {hi:.1%}]"
+
+
 def mean_ci(values: np.ndarray) -> list[float]:
     """Student-t 95 % interval of a mean."""
     if len(values) < 2:
@@ -191,20 +199,14 @@ def evaluate(config: AgentEvalConfig, workers: int = 1, progress: bool = True) -
 def markdown(result: dict) -> str:
     """A one-row markdown table of a result."""
     s = result["summary"]
-
-    def rate(k: str) -> str:
-        if s.get(f"{k}_rate") is None:
-            return "n/a"
-        lo, hi = s[f"{k}_rate_ci95"]
-        return f"{s[f'{k}_rate']:.1%} [{lo:.1%}, {hi:.1%}]"
-
     lo, hi = s["ego_mean_speed_mps_ci95"]
     dlo, dhi = s["ego_distance_m_ci95"]
     cfg = result["config"]
     return (
         "| policy | env | behavior | episodes | collision | at fault | risky | mean speed (m/s) | distance (m) |\n"
         "|---|---|---|---|---|---|---|---|---|\n"
-        f"| {cfg['policy']} | {cfg['env']} | {cfg['behavior']} | {s['episodes']} | {rate('collision')} | "
-        f"{rate('at_fault')} | {rate('risky')} | {s['ego_mean_speed_mps_mean']:.2f} [{lo:.2f}, {hi:.2f}] | "
+        f"| {cfg['policy']} | {cfg['env']} | {cfg['behavior']} | {s['episodes']} | {rate_text(s, 'collision')} | "
+        f"{rate_text(s, 'at_fault')} | {rate_text(s, 'risky')} | "
+        f"{s['ego_mean_speed_mps_mean']:.2f} [{lo:.2f}, {hi:.2f}] | "
         f"{s['ego_distance_m_mean']:.0f} [{dlo:.0f}, {dhi:.0f}] |"
     )

@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from agents.adversary import AdversaryController, load_adversary
-from agents.evaluation import mean_ci, wilson
+from agents.evaluation import mean_ci, rate_text, wilson
 from benchmarks.report import header, publish
 from tae_env.config import json_dict_arg
 
@@ -163,8 +163,8 @@ def _ratio(a: float, b: float) -> float | None:
     return a / b if b > 0 else None
 
 
-def _ratio_text(v: float | None, spec: str = ".2f") -> str:
-    return "n/a (zero reference)" if v is None else format(v, spec)
+def _ratio_text(v: float | None) -> str:
+    return "n/a (zero reference)" if v is None else f"{v:.2f}"
 
 
 def compare(summaries: dict[str, dict], adversaries: list[str], best: str | None, sweeps: dict) -> dict[str, dict]:
@@ -326,14 +326,10 @@ def main(argv: list[str] | None = None) -> int:
     ]
     for mode, res in results.items():
         s = res["summary"]
-
-        def ci(key: str, s: dict = s) -> str:
-            lo, hi = s[f"{key}_rate_ci95"]
-            return f"{s[f'{key}_rate']:.1%} [{lo:.1%}, {hi:.1%}]"
-
         lines.append(
-            f"| {mode} | {ci('ego_at_fault')} | {s['ego_collision_rate']:.1%} | {ci('near_miss')} | "
-            f"{s['risky_rate']:.1%} | {s['adversary_at_fault_rate']:.1%} | {ci('closer_than_2m')} | "
+            f"| {mode} | {rate_text(s, 'ego_at_fault')} | {s['ego_collision_rate']:.1%} | "
+            f"{rate_text(s, 'near_miss')} | "
+            f"{s['risky_rate']:.1%} | {s['adversary_at_fault_rate']:.1%} | {rate_text(s, 'closer_than_2m')} | "
             f"{s['adversary_ego_gap_mean_m_mean']:.1f} | {s['realism_cost_mean_mean']:.2f} | "
             f"{s['aggressiveness_mean_mean']:+.2f} | {s['episodes_to_first_at_fault'] or '-'} | "
             f"{s['steps_per_s']:.0f} |"
@@ -345,8 +341,12 @@ def main(argv: list[str] | None = None) -> int:
     for name, c in comparison.items():
         print(
             f"{name}: ego-at-fault rate / sample's {_ratio_text(c['at_fault_ratio_vs_sample'])}, / best sweep's "
-            f"{_ratio_text(c['at_fault_ratio_vs_best_sweep'])}; realism cost {c['realism_cost']:.2f} against "
-            f"{_ratio_text(c['realism_cost_reference'], '.2f')} at {c['realism_reference_mode']}"
+            f"{_ratio_text(c['at_fault_ratio_vs_best_sweep'])}; realism cost {c['realism_cost']:.2f}"
+            + (
+                f" against {c['realism_cost_reference']:.2f} at {c['realism_reference_mode']}"
+                if c["realism_reference_mode"]
+                else ""
+            )
         )
     speed = None
     if args.throughput_s > 0:

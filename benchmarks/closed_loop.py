@@ -24,6 +24,7 @@ import numpy as np
 from scipy import stats
 from tqdm import tqdm
 
+from agents.evaluation import rate_text
 from benchmarks.report import header, publish
 
 IDM_EGO = "highway_env.vehicle.behavior.IDMVehicle"
@@ -235,13 +236,10 @@ def sweep(args: argparse.Namespace) -> dict:
     )
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        rl, rh = r["risky_rate_ci95"]
-        cl, ch = r["collision_rate_ci95"]
         print(
             f"| {r['offset']:+.1f} | {r['commanded_mean_headway_s']:.2f} | {r['mean_time_headway_s']:.3f} | "
             f"{r['commanded_lane_changes_per_episode']:.1f} / {r['lane_changes_per_episode']:.1f} | "
-            f"{r['risky_rate']:.1%} [{rl:.1%}, {rh:.1%}] | "
-            f"{r['collision_rate']:.1%} [{cl:.1%}, {ch:.1%}] | {r['at_fault_rate']:.1%} | "
+            f"{rate_text(r, 'risky')} | {rate_text(r, 'collision')} | {r['at_fault_rate']:.1%} | "
             f"{r['background_collision_episode_rate']:.1%} |"
         )
     return result

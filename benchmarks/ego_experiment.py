@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import argparse
 
-from agents.evaluation import AgentEvalConfig, evaluate
+from agents.evaluation import AgentEvalConfig, evaluate, rate_text
 from benchmarks.report import header, publish
 
 OFFSETS = (-3.0, -1.0, 0.0, 1.0, 1.5)
@@ -56,13 +56,9 @@ def main(argv: list[str] | None = None) -> int:
         "|---|---|---|---|---|---|",
     ]
     for r in rows:
-
-        def ci(k: str, r: dict = r) -> str:
-            lo, hi = r[f"{k}_rate_ci95"]
-            return f"{r[f'{k}_rate']:.1%} [{lo:.1%}, {hi:.1%}]"
-
         lines.append(
-            f"| {r['policy']} | {r['setting']} | {ci('collision')} | {ci('at_fault')} | {ci('risky')} | "
+            f"| {r['policy']} | {r['setting']} | {rate_text(r, 'collision')} | {rate_text(r, 'at_fault')} | "
+            f"{rate_text(r, 'risky')} | "
             f"{r['ego_mean_speed_mps_mean']:.2f} |"
         )
     table = "\n".join(lines)
