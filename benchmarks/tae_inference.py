@@ -1,10 +1,15 @@
 """Benchmark: TAE inference for all agents of a scene, one batched pass versus one call per agent.
 
-Builds a highway scene with the synthetic population, takes one frame with N vehicles, and times on ONE torch
-thread: (a) the closed-loop path (:func:`generators.tae.scene_context` + encode + decode, all agents at once), with the
-static lane-graph encoding computed in the call and cached (as the environment does per road),
-(b) the per-window batched path over the same agents' dataset windows, (c) N batch-1 per-window calls (the
-per-vehicle baseline). Medians over repeats, same process.
+Times on ONE thread (torch and BLAS), all in one process:
+
+- the environment's replan: :meth:`tae_env.tae_policy.TAEPolicy.plan` (encode + decode of every TAE vehicle, with
+  the lane graph's static encoding cached per road, as the env runs it) in a TAE-Stress-v0 scene of N vehicles, for
+  each inference backend (``cpu``, ``torchscript``, ``eager``), interleaved call by call; the acceptance figure is
+  the ``cpu`` backend's median;
+- on one frame of a synthetic highway scene with N vehicles: (a) the torch closed-loop path
+  (:func:`generators.tae.scene_context` + encode + decode, all agents at once), with the lane-graph encoding computed
+  in the call and cached, (b) the per-window batched path over the same agents' dataset windows, (c) N batch-1
+  per-window calls (the per-vehicle baseline). Medians over repeats.
 
     python -m benchmarks.tae_inference --agents 50 --json benchmarks/results/tae_inference.json
 """
@@ -59,6 +64,65 @@ def scene_tensors(agents: int, seed: int = 0) -> dict:
     }
 
 
+def env_scene(agents: int, seed: int = 0, steps: int = 3) -> dict:
+    """A TAE-Stress-v0 scene with ``agents`` vehicles after ``steps`` env steps: the arrays a replan sees."""
+    import gymnasium as gym
+
+    import tae_env  # noqa: F401
+    from tae_env.traffic import TAE as TAE_KIND
+
+    env = gym.make("TAE-Stress-v0", config={"vehicles_count": agents}).unwrapped
+    env.reset(seed=seed)
+    for _ in range(steps):
+        env.step(1)
+    s = env.state
+    states, mask = env.history.ordered()
+    rows = np.flatnonzero((s.kind == TAE_KIND) & s.active)
+    return {
+        "network": env.road.network,
+        "states": states,
+        "mask": mask,
+        "sizes": np.stack([s.length, s.width], 1),
+        "rows": rows,
+        "vehicles": int(s.active.sum()),
+    }
+
+
+def replan_ms(model: TAE, agents: int, repeats: int, backends=("cpu", "torchscript", "eager")) -> dict:
+    """Median and 10 % quantile (ms) of the env's replan per backend, interleaved call by call, plus the largest
+    plan difference (m) of each backend from ``eager``."""
+    from tae_env.tae_policy import TAEPolicy
+
+    sc = env_scene(agents)
+    n = len(sc["rows"])
+    policies = {b: TAEPolicy(model, sc["network"], backend=b) for b in backends}
+    nan, keep = np.full(n, np.nan), np.full(n, -1)
+
+    def call(policy):
+        return policy.plan(sc["states"], sc["mask"], sc["sizes"], sc["rows"], nan, keep)
+
+    plans = {b: call(p)["plan"] for b, p in policies.items()}  # warm-up (compiles, traces)
+    for _ in range(5):
+        for p in policies.values():
+            call(p)
+    times: dict[str, list[float]] = {b: [] for b in backends}
+    for _ in range(repeats):
+        for b, p in policies.items():
+            t0 = time.perf_counter()
+            call(p)
+            times[b].append(time.perf_counter() - t0)
+    ref = plans.get("eager")
+    return {
+        "targets": n,
+        "vehicles": sc["vehicles"],
+        "median_ms": {b: 1000.0 * float(np.median(t)) for b, t in times.items()},
+        "p10_ms": {b: 1000.0 * float(np.quantile(t, 0.1)) for b, t in times.items()},
+        "max_plan_difference_from_eager_m": {
+            b: float(np.abs(plans[b] - ref).max()) for b in backends if ref is not None and b != "eager"
+        },
+    }
+
+
 def _median_ms(fn, repeats: int) -> float:
     for _ in range(5):
         fn()
@@ -77,7 +141,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ckpt", help="checkpoint (default: the bundled one, or an untrained default-size model)")
     parser.add_argument("--json", help="write the results here")
     args = parser.parse_args(argv)
-    torch.set_num_threads(1)
+    from tae_env.tae_policy import set_threads
+
+    set_threads(1)
     if args.ckpt or default_checkpoint_path().is_file():
         model, _ = load(args.ckpt)
     else:
@@ -106,6 +172,7 @@ def main(argv: list[str] | None = None) -> int:
         for b in singles:
             model(b)
 
+    replan = replan_ms(model, args.agents, max(args.repeats, 200))
     with torch.inference_mode():
         scene_ms = _median_ms(closed_loop, args.repeats)
         scene_cached_ms = _median_ms(lambda: closed_loop(cached), args.repeats)
@@ -114,7 +181,11 @@ def main(argv: list[str] | None = None) -> int:
         single_ms = _median_ms(per_agent, max(10, args.repeats // 20))
     result = {
         **header("tae_inference", argv),
-        "torch_threads": 1,
+        "threads": 1,
+        "env_replan": replan,
+        "env_replan_cpu_median_ms": replan["median_ms"]["cpu"],
+        "env_replan_torchscript_over_cpu": replan["median_ms"]["torchscript"] / replan["median_ms"]["cpu"],
+        "target": {"env_replan_cpu_median_ms<=1": replan["median_ms"]["cpu"] <= 1.0},
         "agents": n,
         "lane_nodes": int(s["lane_nodes"].shape[0]),
         "parameters": int(sum(p.numel() for p in model.parameters())),
@@ -125,6 +196,13 @@ def main(argv: list[str] | None = None) -> int:
         "per_agent_calls_ms": single_ms,
         "per_agent_over_scene_batched": single_ms / scene_ms,
     }
+    med = replan["median_ms"]
+    print(
+        f"env replan of {replan['targets']} TAE vehicles, median ms: "
+        + ", ".join(f"{b} {v:.3f}" for b, v in med.items())
+        + f" (target: cpu <= 1 ms: {'met' if med['cpu'] <= 1.0 else 'not met'})",
+        flush=True,
+    )
     publish(result, args.json)
     return 0
 

@@ -17,6 +17,8 @@ from typing import Any
 #: Programs that set the behavior latents of the background vehicles each episode.
 BEHAVIOR_PROGRAMS = ("sample", "encode", "sweep", "fixed")
 INTENTIONS = ("keep", "left", "right")
+#: TAE inference backends (see :mod:`tae_env.tae_policy`); all give the same plans to float32 rounding.
+INFERENCE_BACKENDS = ("cpu", "torchscript", "eager")
 #: Observation features the fast Kinematics builder supports.
 KINEMATIC_FEATURES = ("presence", "x", "y", "vx", "vy", "heading", "cos_h", "sin_h")
 
@@ -80,7 +82,8 @@ def default_config(scenario: str) -> dict[str, Any]:
         "gap_acceptance": dict(DEFAULT_GAP_ACCEPTANCE),  # lane-change gaps: max(min_gap_m, fraction*tau*v)
         "reaction_time_s": 0.0,  # s a TAE driver takes from a danger to emergency braking (0 = at once)
         "show_plans": False,  # draw the TAE plans in rgb_array frames
-        "torch_threads": 1,  # torch intra-op threads set at construction; None leaves torch's setting alone
+        "torch_threads": 1,  # torch and BLAS threads set at construction; None leaves their settings alone
+        "inference_backend": "cpu",  # TAE inference: "cpu" (compiled numpy), "torchscript" or "eager" (torch)
     }
     if scenario == "merge":
         cfg.update(
@@ -265,6 +268,8 @@ def validate_config(config: Mapping[str, Any] | None, scenario: str) -> dict[str
     threads = cfg["torch_threads"]
     if threads is not None:
         _number("torch_threads", threads, 1, 256, integer=True)
+    if cfg["inference_backend"] not in INFERENCE_BACKENDS:
+        raise _fail("inference_backend", cfg["inference_backend"], f"one of {list(INFERENCE_BACKENDS)}")
     obs = cfg["observation"]
     if not isinstance(obs, Mapping) or "type" not in obs:
         raise _fail("observation", obs, 'a dict with a "type" key, e.g. {"type": "Kinematics"}')

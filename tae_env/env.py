@@ -8,7 +8,6 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import torch
 from highway_env import utils
 from highway_env.envs.common.abstract import AbstractEnv
 from highway_env.envs.common.action import action_factory
@@ -23,7 +22,7 @@ from tae_env.config import INTENTIONS, validate_behavior, validate_config
 from tae_env.metrics import RECENT_LANE_CHANGE_S, EpisodeMetrics, classify_collision
 from tae_env.observation import FastKinematics
 from tae_env.road_geometry import LaneTable
-from tae_env.tae_policy import TAEPolicy, load_model
+from tae_env.tae_policy import TAEPolicy, load_model, set_threads
 from tae_env.traffic import EGO, IDM, TAE, HistoryBuffer, TrafficState
 from tae_env.vehicles import ArrayRoad, ArrayVehicle
 
@@ -47,12 +46,12 @@ LANE_CENTRING_S = 1.5
 _ROADS: dict[tuple, tuple] = {}
 
 
-def _road_assets(key: tuple, make_network, model) -> tuple[RoadNetwork, LaneTable, TAEPolicy]:
+def _road_assets(key: tuple, make_network, model, backend: str) -> tuple[RoadNetwork, LaneTable, TAEPolicy]:
     """Network, lane table and TAE policy of a road, built once per process (they are static)."""
-    full_key = (*key, id(model))
+    full_key = (*key, id(model), backend)
     if full_key not in _ROADS:
         network = make_network()
-        _ROADS[full_key] = (network, LaneTable(network), TAEPolicy(model, network))
+        _ROADS[full_key] = (network, LaneTable(network), TAEPolicy(model, network, backend=backend))
     return _ROADS[full_key]
 
 
@@ -109,8 +108,8 @@ class _TAEStress:
                 f"render_mode {render_mode!r} is not supported; use one of {self.metadata['render_modes']}"
             )
         cfg = validate_config(config, self.SCENARIO)
-        if cfg["torch_threads"] is not None and torch.get_num_threads() != cfg["torch_threads"]:
-            torch.set_num_threads(cfg["torch_threads"])
+        if cfg["torch_threads"] is not None:
+            set_threads(cfg["torch_threads"])
         self.model, self.model_metadata = load_model(cfg["checkpoint"])
         self.state: TrafficState | None = None
         self._episode_behavior: dict | None = None
@@ -182,7 +181,9 @@ class _TAEStress:
 
     def _reset(self) -> None:
         key = (self.SCENARIO, self.config["lanes_count"], float(self.config["duration"]))
-        network, self.lanes, self.policy = _road_assets(key, self._make_network, self.model)
+        network, self.lanes, self.policy = _road_assets(
+            key, self._make_network, self.model, self.config["inference_backend"]
+        )
         self.road = ArrayRoad(
             network=network, np_random=self.np_random, record_history=self.config["show_trajectories"]
         )
@@ -991,7 +992,9 @@ class _TAEStress:
         self.model, self.model_metadata = load_model(self.config["checkpoint"])
         key = (self.SCENARIO, self.config["lanes_count"], float(self.config["duration"]))
         if self.road is not None:
-            _, _, self.policy = _road_assets(key, lambda: self.road.network, self.model)
+            _, _, self.policy = _road_assets(
+                key, lambda: self.road.network, self.model, self.config["inference_backend"]
+            )
 
 
 class TAEStressEnv(_TAEStress, HighwayEnv):
@@ -1049,7 +1052,9 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
     reaches the lane boundary is given up; ``imposed_decel_mps2 = 0`` uses the gaps projected over ``horizon_s``
     at the present speeds instead), reaction_time_s (0 s: a TAE driver who needs emergency braking brakes that many
     seconds after the danger began; the danger ends when the braking needed falls under half the 3 m/s^2 level),
-    show_plans, torch_threads. Unknown keys and bad values raise ``ValueError``.
+    show_plans, torch_threads (torch and BLAS threads, 1), inference_backend (``"cpu"``: TAE's compiled CPU twin;
+    ``"torchscript"`` or ``"eager"``: the torch module; the same plans to float32 rounding). Unknown keys and bad
+    values raise ``ValueError``.
 
     Programs: ``sample`` draws each vehicle's aggressiveness from the prior and its intention from the training
     data's class frequencies (with ``shift`` s, the background draws come from N(-s, 1) instead of the prior

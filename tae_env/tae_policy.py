@@ -3,6 +3,10 @@
 The policy sees arrays (10 Hz histories of every vehicle, sizes, the road's lane graph) and returns 3 s plans in the
 world frame. The behavior latents (aggressiveness score ``u`` of ln tau and intention) come from the episode's
 behavior program; the remaining latents are TAE's most likely values for the current context.
+
+Backends (same plans to float32 rounding): ``"cpu"`` (default) runs :class:`generators.cpu_inference.CpuTAE`, the
+network's BLAS products with compiled loops between them; ``"torchscript"`` and ``"eager"`` run the torch module
+(traced per shape, or as is), the reference implementation.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from generators.cpu_inference import CpuTAE
 from generators.lane_graph import from_highway_network
 from generators.tae import TAE, encode_lane_graph, scene_context
 
@@ -22,8 +27,22 @@ LANE_CROP_M = 70.0
 LANE_RADIUS_M, MAX_LANE_NODES = 60.0, 64
 #: Traced encoders: targets and the lane crop are padded to multiples of these, and at most MAX_TRACES are kept.
 TARGET_BUCKET, LANE_BUCKET, MAX_TRACES = 8, 512, 32
+#: Inference backends of :class:`TAEPolicy`.
+BACKENDS = ("cpu", "torchscript", "eager")
 
 _MODELS: dict[str, tuple[TAE, dict]] = {}
+_BLAS_THREADS: list[int] = []
+
+
+def set_threads(threads: int) -> None:
+    """Process-wide intra-op threads of torch and of the BLAS libraries behind numpy and the ``"cpu"`` backend."""
+    if torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
+    if _BLAS_THREADS != [threads]:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(threads, user_api="blas")
+        _BLAS_THREADS[:] = [threads]
 
 
 def load_model(checkpoint: str | Path | None) -> tuple[TAE, dict]:
@@ -76,11 +95,15 @@ class TAEPolicy:
     Args:
         model: a trained TAE (eval mode).
         network: the highway-env road network the vehicles drive on; its lane graph is encoded once.
+        backend: one of :data:`BACKENDS` (see the module docstring).
     """
 
-    def __init__(self, model: TAE, network, traced: bool = True) -> None:
+    def __init__(self, model: TAE, network, backend: str = "cpu") -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.model = model
-        self.traced = traced
+        self.backend = backend
+        self.traced = backend == "torchscript"
         self._traces: dict[tuple, torch.jit.ScriptModule] = {}
         self._encoder = _Encoder(model).eval()
         self._decoder_traces: dict[int, torch.jit.ScriptFunction] = {}
@@ -95,9 +118,14 @@ class TAEPolicy:
         self.lane_y = graph.nodes[order.numpy(), 1]
         self._window = np.arange(MAX_LANE_NODES)
         self._one_hot = torch.eye(3)  # row k: intention k forced
+        self._eye = np.eye(3, dtype=np.float32)
         self.lane_feats = feats[order].contiguous()
         with torch.inference_mode():
             self.lane_kv = tuple(t.contiguous() for t in model.features.actor_map.project_keys(self.lane_feats))
+        self.cpu = CpuTAE(model) if backend == "cpu" else None
+        if self.cpu is not None:
+            self.lane_xy = np.ascontiguousarray(self.lane_nodes[:, :2].numpy())
+            self.cpu_lane_kv = self.cpu.lane_keys(self.lane_feats.numpy())
         self.mu = float(model.cfg.agg_mu)
         self.sigma = float(model.cfg.agg_sigma)
         self.intention_prior = np.asarray(model.cfg.intention_prior, dtype=float)
@@ -147,7 +175,7 @@ class TAEPolicy:
             self._decoder_traces[b] = fn
         return fn(*args)
 
-    def _lane_windows(self, pos: np.ndarray, lo: int, hi: int) -> tuple[torch.Tensor, torch.Tensor] | None:
+    def _lane_windows(self, pos: np.ndarray, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray] | None:
         """Each target's lane nodes within ``LANE_RADIUS_M`` as (indices into the crop [lo, hi), validity), both
         [B, MAX_LANE_NODES], from an x window on the sorted nodes; None when a window holds more nodes than the
         model takes (the caller then picks the nearest by distance)."""
@@ -162,7 +190,16 @@ class TAEPolicy:
         node = lo + idx
         d = np.hypot(self.lane_x[node] - pos[:, :1], self.lane_y[node] - pos[:, 1:])
         ok = inside & (d <= LANE_RADIUS_M)
-        return torch.as_tensor(idx, dtype=torch.long), torch.as_tensor(ok)
+        return idx, ok
+
+    def _nearest_lanes(self, pos: np.ndarray, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
+        """As :meth:`_lane_windows` for any crowding: the nearest ``MAX_LANE_NODES`` nodes of the crop within
+        ``LANE_RADIUS_M`` of each target (the torch path's ``cdist`` and ``topk``)."""
+        d = np.hypot(self.lane_x[None, lo:hi] - pos[:, :1], self.lane_y[None, lo:hi] - pos[:, 1:])
+        d[d > LANE_RADIUS_M] = np.inf
+        m = min(MAX_LANE_NODES, hi - lo)
+        idx = np.argpartition(d, m - 1, axis=1)[:, :m] if m < hi - lo else np.broadcast_to(np.arange(m), d.shape)
+        return np.ascontiguousarray(idx), np.isfinite(np.take_along_axis(d, idx, axis=1))
 
     def calibrated_intentions(self, probs: np.ndarray) -> np.ndarray:
         """[B, 3] intention probabilities of a 5 s window from the encoder's [B, 3].
@@ -192,6 +229,23 @@ class TAEPolicy:
         tx = states[targets, -1, 0]
         lo = int(np.searchsorted(self.lane_x, tx.min() - LANE_CROP_M, side="left"))
         hi = int(np.searchsorted(self.lane_x, tx.max() + LANE_CROP_M, side="right"))
+        if self.cpu is not None:
+            if hi <= lo:  # no lane node near the targets: a one-node crop whose node is out of reach
+                lo = min(lo, len(self.lane_x) - 1)
+                hi = lo + 1
+            pos = states[targets, -1, :2]
+            idx, ok = self._lane_windows(pos, lo, hi) or self._nearest_lanes(pos, lo, hi)
+            lane_kv = (self.cpu_lane_kv[0][lo:hi], self.cpu_lane_kv[1][lo:hi])
+            enc = self.cpu.encode(states, mask, sizes, targets, self.lane_xy[lo:hi], lane_kv, idx, ok)
+            probs = enc["z_int"].astype(np.float64)
+            return {
+                "cpu": enc,
+                "origin": pos.copy(),
+                "targets": targets.copy(),
+                "u": enc["u"].astype(np.float64),
+                "intention_probs": probs,
+                "window_intention_probs": self.calibrated_intentions(probs),
+            }
         if self.traced:
             # pad targets and the lane crop to buckets, so that a few traces serve all replans
             b_pad = -(-b // TARGET_BUCKET) * TARGET_BUCKET
@@ -202,6 +256,8 @@ class TAEPolicy:
         else:
             targets_in = targets
         select = self._lane_windows(states[targets_in, -1, :2], lo, hi)
+        if select is not None:
+            select = (torch.as_tensor(select[0], dtype=torch.long), torch.as_tensor(select[1]))
         args = (
             torch.as_tensor(states, dtype=torch.float32),
             torch.as_tensor(mask),
@@ -235,8 +291,12 @@ class TAEPolicy:
     @staticmethod
     def select_context(ctx: dict, keep: np.ndarray) -> dict:
         """The part of an :meth:`encode` context for the targets where ``keep`` [B] (bool) is True."""
-        mask = torch.as_tensor(np.asarray(keep, dtype=bool))
+        keep = np.asarray(keep, dtype=bool)
         out = {k: v[keep] for k, v in ctx.items() if isinstance(v, np.ndarray)}
+        if "cpu" in ctx:
+            out["cpu"] = {k: v[keep] for k, v in ctx["cpu"].items()}
+            return out
+        mask = torch.as_tensor(keep)
         out["x"] = ctx["x"][mask]
         out["lead"] = {k: v[mask] for k, v in ctx["lead"].items()}
         out["latents"] = {k: v[mask] for k, v in ctx["latents"].items()}
@@ -257,6 +317,8 @@ class TAEPolicy:
             The context's numpy entries plus ``plan`` [B, 30, 2] world positions every 0.1 s (m), ``finite`` [B]
             bool (the plan has no NaN or inf) and ``v_desired`` [B] the desired speeds decoded with (m/s).
         """
+        if "cpu" in ctx:
+            return self._decode_cpu(ctx, u_fixed, intention, v_desired)
         enc = ctx["latents"]
         u_enc = enc["u"][:, 0]
         uf = torch.as_tensor(u_fixed, dtype=torch.float32)
@@ -285,6 +347,27 @@ class TAEPolicy:
             "window_intention_probs": ctx["window_intention_probs"],
             "finite": finite,
             "v_desired": vd.numpy().astype(np.float64),
+        }
+
+    def _decode_cpu(
+        self, ctx: dict, u_fixed: np.ndarray, intention: np.ndarray, v_desired: np.ndarray | None
+    ) -> dict[str, np.ndarray]:
+        """:meth:`decode` of a context made by the ``"cpu"`` backend."""
+        enc = ctx["cpu"]
+        u_fixed = np.asarray(u_fixed, dtype=np.float32)
+        u = np.where(np.isnan(u_fixed), enc["u"], u_fixed)
+        forced = np.asarray(intention, dtype=np.int64)
+        z_int = np.where((forced >= 0)[:, None], self._eye[np.maximum(forced, 0)], enc["z_int"])
+        rel, vd = self.cpu.decode(enc, u, z_int, v_desired)
+        plan = rel + ctx["origin"][:, None, :]
+        finite = np.isfinite(plan).all(axis=(1, 2)) & np.isfinite(ctx["u"])
+        return {
+            "plan": plan,
+            "u": ctx["u"],
+            "intention_probs": ctx["intention_probs"],
+            "window_intention_probs": ctx["window_intention_probs"],
+            "finite": finite,
+            "v_desired": vd.astype(np.float64),
         }
 
     def plan(

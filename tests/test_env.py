@@ -270,24 +270,54 @@ def test_idm_ego_drives_itself_and_ignores_actions():
         make("TAE-Stress-v0", ego_vehicle_type="highway_env.vehicle.NoSuchVehicle")
 
 
-def test_traced_encoder_matches_eager():
+def test_every_backend_computes_the_same_plans():
+    """The compiled CPU twin, the traced and the eager torch module agree on a replan with mixed behavior latents
+    (encoded and fixed aggressiveness, encoded and forced intentions, decoded and given desired speeds)."""
+    from tae_env.tae_policy import BACKENDS, TAEPolicy
+
     env = make("TAE-Stress-v0", vehicles_count=20)
     env.reset(seed=0)
     env.step(1)
-    s, policy = env.state, env.policy
+    s = env.state
     states, mask = env.history.ordered()
     rows = np.flatnonzero(s.kind == TAE)
     sizes = np.stack([s.length, s.width], 1)
-    policy.traced = True
-    traced = policy.encode(states, mask, sizes, rows)
-    policy.traced = False
-    try:
-        eager = policy.encode(states, mask, sizes, rows)
-    finally:
-        policy.traced = True
-    np.testing.assert_allclose(traced["x"].numpy(), eager["x"].numpy(), atol=1e-5)
-    np.testing.assert_allclose(traced["u"], eager["u"], atol=1e-5)
-    np.testing.assert_allclose(traced["intention_probs"], eager["intention_probs"], atol=1e-5)
+    k = np.arange(len(rows))
+    u_fixed = np.where(k % 2 == 0, np.nan, 1.5 - (k % 3))
+    intention = k % 4 - 1  # -1 encoded, 0 keep, 1 left, 2 right
+    v_desired = np.where(k % 3 == 0, np.nan, 28.0)
+    policies = {b: TAEPolicy(env.model, env.road.network, backend=b) for b in BACKENDS}
+    out = {b: p.plan(states, mask, sizes, rows, u_fixed, intention, v_desired) for b, p in policies.items()}
+    ref = out["eager"]
+    assert ref["finite"].all()
+    for b in ("cpu", "torchscript"):
+        np.testing.assert_allclose(out[b]["u"], ref["u"], atol=1e-5)
+        np.testing.assert_allclose(out[b]["intention_probs"], ref["intention_probs"], atol=1e-5)
+        np.testing.assert_allclose(out[b]["plan"], ref["plan"], atol=1e-3)
+        np.testing.assert_allclose(out[b]["v_desired"], ref["v_desired"], atol=1e-4)
+    # a sub-context decodes as the whole one did for its rows (the behavior-aware planner's path)
+    for b, p in policies.items():
+        ctx = p.encode(states, mask, sizes, rows)
+        keep = k % 2 == 1
+        sub = p.decode(p.select_context(ctx, keep), u_fixed[keep], intention[keep], v_desired[keep])
+        np.testing.assert_allclose(sub["plan"], out[b]["plan"][keep], atol=1e-4)
+    with pytest.raises(ValueError, match="backend"):
+        TAEPolicy(env.model, env.road.network, backend="onnx")
+    with pytest.raises(ValueError, match="inference_backend"):
+        make("TAE-Stress-v0", inference_backend="gpu")
+
+
+def test_backends_drive_the_same_episode():
+    """Same seed, cpu against torchscript backend: the first steps give the same observations to 1e-4."""
+    a = make("TAE-Stress-v0", inference_backend="cpu")
+    b = make("TAE-Stress-v0", inference_backend="torchscript")
+    oa, _ = a.reset(seed=3)
+    ob, _ = b.reset(seed=3)
+    np.testing.assert_array_equal(oa, ob)
+    for _ in range(3):
+        oa, *_ = a.step(1)
+        ob, *_ = b.step(1)
+        np.testing.assert_allclose(oa, ob, atol=1e-4)
 
 
 def test_emergency_braking_sees_a_braking_leader():

@@ -1,0 +1,653 @@
+"""Inference-only CPU twin of TAE's closed-loop path, for the environment's replans.
+
+:class:`CpuTAE` holds the weights of a trained :class:`generators.tae.TAE` (variant ``"tae"``) as float32 arrays
+and computes what :func:`generators.tae.scene_context`, :meth:`TAE.encode_features` and
+:meth:`TAE.decode_with_speed` compute in eval mode, for many agents of one scene at once; its outputs equal
+torch's to float32 rounding (tested). The network's tensors are small (tens of agents, 32 to 128 channels), so
+torch spends most of a replan dispatching operators and writing intermediate tensors. Here the matrix products go
+to BLAS through numpy, and everything between them (the history features, each convolution's im2col, group norm
+and ReLU, the neighbour search, both attentions, the car-following rollout) runs as a few loops compiled by numba
+that read and write each value once.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import scipy.linalg.cython_blas  # noqa: F401 - the BLAS numba's products call, loaded now so thread limits see it
+import torch
+
+from generators.tae import DT_S, LEADER_LATERAL_M, NO_LEADER_GAP_M, POS_SCALE_M, SPEED_SCALE_MPS, TAE
+
+GROUP_NORM_EPS = 1e-5
+#: Car-following rollout constants of :func:`generators.tae.car_following_rollout` (its defaults).
+MIN_GAP_M, SUBSTEP_S = 7.0, 0.3
+
+#: Compiled with IEEE semantics for NaN and inf (the kernels use both) but free to reorder sums, so that loops
+#: over channels vectorize.
+_jit = numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    return np.ascontiguousarray(t.detach().cpu().numpy().astype(np.float32))
+
+
+# --- compiled kernels -----------------------------------------------------------------------------------------
+@_jit
+def _taps(cols, v, width, dil):  # pragma: no cover - compiled
+    """Fill taps 0 and 2 of an im2col [V, H, 3 * width] from its middle tap: ``cols[v, t, k * width + c]`` holds
+    channel c of frame ``t + (k - 1) * dil`` (zero outside the history)."""
+    h = cols.shape[1]
+    for t in range(h):
+        if t >= dil:
+            for c in range(width):
+                cols[v, t, c] = cols[v, t - dil, width + c]
+        else:
+            for c in range(width):
+                cols[v, t, c] = 0.0
+        if t + dil < h:
+            for c in range(width):
+                cols[v, t, 2 * width + c] = cols[v, t + dil, width + c]
+        else:
+            for c in range(width):
+                cols[v, t, 2 * width + c] = 0.0
+
+
+@_jit
+def _input_cols(states, mask, pos_scale, speed_scale, cols):  # pragma: no cover - compiled
+    """The history CNN's input of every vehicle (x, y relative to the present position / pos_scale, vx, vy /
+    speed_scale, cos and sin of heading, all masked, then the mask) as the first layer's im2col [V, H, 21]."""
+    v_count, h = mask.shape
+    for v in range(v_count):
+        x0 = states[v, h - 1, 0]
+        y0 = states[v, h - 1, 1]
+        for t in range(h):
+            m = np.float32(1.0) if mask[v, t] else np.float32(0.0)
+            cols[v, t, 7] = (states[v, t, 0] - x0) * pos_scale * m
+            cols[v, t, 8] = (states[v, t, 1] - y0) * pos_scale * m
+            cols[v, t, 9] = states[v, t, 2] * speed_scale * m
+            cols[v, t, 10] = states[v, t, 3] * speed_scale * m
+            cols[v, t, 11] = np.cos(states[v, t, 4]) * m
+            cols[v, t, 12] = np.sin(states[v, t, 4]) * m
+            cols[v, t, 13] = m
+        _taps(cols, v, 7, 1)
+
+
+@_jit
+def _norm_affine(y, bias, gamma, beta, v, scale, shift):  # pragma: no cover - compiled
+    """GroupNorm (one group) of ``y[v] + bias`` as a per-channel affine map: normalized = y * scale + shift."""
+    h, c = y.shape[1], y.shape[2]
+    s = 0.0
+    for t in range(h):
+        for k in range(c):
+            s += y[v, t, k] + bias[k]
+    mean = s / (h * c)
+    q = 0.0
+    for t in range(h):
+        for k in range(c):
+            d = y[v, t, k] + bias[k] - mean
+            q += d * d
+    inv = 1.0 / np.sqrt(q / (h * c) + GROUP_NORM_EPS)
+    for k in range(c):
+        scale[k] = inv * gamma[k]
+        shift[k] = beta[k] + (bias[k] - mean) * inv * gamma[k]
+
+
+@_jit
+def _norm_relu_cols(y, bias, gamma, beta, dil, cols):  # pragma: no cover - compiled
+    """Bias, group norm and ReLU of a convolution's output y [V, H, C], written as the next layer's im2col."""
+    v_count, h, c = y.shape
+    scale = np.empty(c, np.float32)
+    shift = np.empty(c, np.float32)
+    for v in range(v_count):
+        _norm_affine(y, bias, gamma, beta, v, scale, shift)
+        for t in range(h):
+            for k in range(c):
+                cols[v, t, c + k] = max(y[v, t, k] * scale[k] + shift[k], np.float32(0.0))
+        _taps(cols, v, c, dil)
+
+
+@_jit
+def _norm_relu_pool(y, bias, gamma, beta, pooled):  # pragma: no cover - compiled
+    """Bias, group norm and ReLU of the last convolution, pooled as [last frame, mean over frames] [V, 2C]."""
+    v_count, h, c = y.shape
+    scale = np.empty(c, np.float32)
+    shift = np.empty(c, np.float32)
+    acc = np.empty(c, np.float32)
+    for v in range(v_count):
+        _norm_affine(y, bias, gamma, beta, v, scale, shift)
+        acc[:] = 0.0
+        for t in range(h):
+            for k in range(c):
+                acc[k] += max(y[v, t, k] * scale[k] + shift[k], np.float32(0.0))
+        for k in range(c):
+            pooled[v, k] = max(y[v, h - 1, k] * scale[k] + shift[k], np.float32(0.0))
+            pooled[v, c + k] = acc[k] / h
+
+
+@_jit
+def _attend(q, keys, values, null, rel_k, rel_v, key_rows, rel_x, rel_y, ok, out):  # pragma: no cover - compiled
+    """One query's attention: q [D] (scaled) over the null key and the valid ``keys[key_rows[n]]`` shifted by
+    ``rel_k`` [2, D] times the relative position (rel_x[n], rel_y[n]); the result [D] is written to ``out``."""
+    d = q.shape[0]
+    n = key_rows.shape[0]
+    qx = np.float32(0.0)
+    qy = np.float32(0.0)
+    top = np.float32(0.0)
+    for j in range(d):
+        qx += q[j] * rel_k[0, j]
+        qy += q[j] * rel_k[1, j]
+        top += q[j] * null[j]
+    null_logit = top
+    logits = np.empty(n, np.float32)
+    for i in range(n):
+        if not ok[i]:
+            continue
+        row = key_rows[i]
+        s = np.float32(qx * rel_x[i] + qy * rel_y[i])
+        for j in range(d):
+            s += q[j] * keys[row, j]
+        logits[i] = s
+        top = max(top, s)
+    w_null = np.exp(null_logit - top)
+    total = w_null
+    mx = np.float32(0.0)
+    my = np.float32(0.0)
+    for j in range(d):
+        out[j] = w_null * null[j]
+    for i in range(n):
+        if not ok[i]:
+            continue
+        w = np.exp(logits[i] - top)
+        total += w
+        mx += w * rel_x[i]
+        my += w * rel_y[i]
+        row = key_rows[i]
+        for j in range(d):
+            out[j] += w * values[row, j]
+    for j in range(d):
+        out[j] = (out[j] + mx * rel_v[0, j] + my * rel_v[1, j]) / total
+
+
+@_jit
+def _context(
+    states,
+    present,
+    sizes,
+    targets,
+    actor,
+    proj,
+    lane_xy,
+    lane_k,
+    lane_v,
+    lane_idx,
+    lane_ok,
+    att,
+    max_neighbours,
+    radius_m,
+    fused,
+    lead,
+):  # pragma: no cover - compiled
+    """Per target: neighbours, leader, actor-map and actor-actor attention; writes the fusion layer's input
+    ``fused`` [B, 3C + 3] and the leader state ``lead`` [B, 5] (gap m, speed m/s, has, vx, vy m/s).
+
+    ``proj`` [V, 4D]: every vehicle's actor-actor query, key and value and its actor-map query (biases and scales
+    included); ``att`` [10, D]: the relative-position rows of the actor-map keys (0-1) and values (2-3), its null
+    key (4), then the actor-actor ones: keys (5-6), null key (7), values (8-9)."""
+    b_count = targets.shape[0]
+    v_count, h = states.shape[0], states.shape[1]
+    c = actor.shape[1]
+    d = proj.shape[1] // 4
+    nbr = np.empty(max_neighbours, np.int64)
+    nbr_d2 = np.empty(max_neighbours)
+    rel_x = np.empty(max_neighbours, np.float32)
+    rel_y = np.empty(max_neighbours, np.float32)
+    nbr_ok = np.ones(max_neighbours, np.bool_)
+    m = lane_idx.shape[1]
+    lane_rx = np.empty(m, np.float32)
+    lane_ry = np.empty(m, np.float32)
+    r2 = radius_m * radius_m
+    inv_scale = np.float32(1.0 / POS_SCALE_M)
+    for b in range(b_count):
+        tv = targets[b]
+        tx = states[tv, h - 1, 0]
+        ty = states[tv, h - 1, 1]
+        # the nearest present vehicles within the radius (insertion into a sorted list of at most K)
+        count = 0
+        for v in range(v_count):
+            if v == tv or not present[v]:
+                continue
+            dx = states[v, h - 1, 0] - tx
+            dy = states[v, h - 1, 1] - ty
+            d2 = dx * dx + dy * dy
+            if d2 > r2:
+                continue
+            if count == max_neighbours and d2 >= nbr_d2[count - 1]:
+                continue
+            i = count if count < max_neighbours else max_neighbours - 1
+            while i > 0 and nbr_d2[i - 1] > d2:
+                if i < max_neighbours:
+                    nbr_d2[i] = nbr_d2[i - 1]
+                    nbr[i] = nbr[i - 1]
+                i -= 1
+            nbr_d2[i] = d2
+            nbr[i] = v
+            if count < max_neighbours:
+                count += 1
+        # the leader: the nearest neighbour ahead within LEADER_LATERAL_M
+        best = -1
+        best_dx = np.inf
+        for i in range(count):
+            dx = states[nbr[i], h - 1, 0] - tx
+            dy = states[nbr[i], h - 1, 1] - ty
+            rel_x[i] = dx * inv_scale
+            rel_y[i] = dy * inv_scale
+            if dx > 0 and abs(dy) < LEADER_LATERAL_M and dx < best_dx:
+                best_dx = dx
+                best = nbr[i]
+        vx0 = states[tv, h - 1, 2]
+        lead[b, 3] = vx0
+        lead[b, 4] = states[tv, h - 1, 3]
+        vx = max(vx0, np.float32(0.5))
+        if best >= 0:
+            gap = np.float32(best_dx + 0.5 * (sizes[best, 0] - sizes[tv, 0]))
+            speed = states[best, h - 1, 2]
+            lead[b, 0] = gap
+            lead[b, 1] = speed
+            lead[b, 2] = 1.0
+            fused[b, 3 * c] = 1.0
+            fused[b, 3 * c + 1] = min(gap / vx, np.float32(10.0)) / np.float32(10.0)
+            fused[b, 3 * c + 2] = (vx0 - speed) / np.float32(10.0)
+        else:
+            lead[b, 0] = NO_LEADER_GAP_M
+            lead[b, 1] = 0.0
+            lead[b, 2] = 0.0
+            fused[b, 3 * c] = 0.0
+            fused[b, 3 * c + 1] = 1.0
+            fused[b, 3 * c + 2] = 0.0
+        for j in range(c):
+            fused[b, j] = actor[tv, j]
+        # actor-map attention over the target's lane segments, actor-actor over its neighbours
+        for i in range(m):
+            row = lane_idx[b, i]
+            lane_rx[i] = (lane_xy[row, 0] - tx) * inv_scale
+            lane_ry[i] = (lane_xy[row, 1] - ty) * inv_scale
+        _attend(
+            proj[tv, 3 * d :],
+            lane_k,
+            lane_v,
+            att[4],
+            att[0:2],
+            att[2:4],
+            lane_idx[b],
+            lane_rx,
+            lane_ry,
+            lane_ok[b],
+            fused[b, c : c + d],
+        )
+        _attend(
+            proj[tv, :d],
+            proj[:, d : 2 * d],
+            proj[:, 2 * d : 3 * d],
+            att[7],
+            att[5:7],
+            att[8:10],
+            nbr[:count],
+            rel_x[:count],
+            rel_y[:count],
+            nbr_ok[:count],
+            fused[b, c + d : c + 2 * d],
+        )
+
+
+@_jit
+def _actor(states, mask, convs, biases, gammas, betas, cols0, cols1, cols2, out_w, out_b):  # pragma: no cover
+    """The history CNN of every vehicle -> [V, C]: input features, three (im2col product, group norm, ReLU)
+    layers of dilations 1, 2, 4, then the output layer on [last frame, mean over frames]."""
+    v, h = mask.shape
+    _input_cols(states, mask, np.float32(1.0 / POS_SCALE_M), np.float32(1.0 / SPEED_SCALE_MPS), cols0)
+    y = np.dot(cols0.reshape((v * h, cols0.shape[2])), convs[0]).reshape((v, h, convs[0].shape[1]))
+    _norm_relu_cols(y, biases[0], gammas[0], betas[0], 2, cols1)
+    y = np.dot(cols1.reshape((v * h, cols1.shape[2])), convs[1]).reshape((v, h, convs[1].shape[1]))
+    _norm_relu_cols(y, biases[1], gammas[1], betas[1], 4, cols2)
+    y = np.dot(cols2.reshape((v * h, cols2.shape[2])), convs[2]).reshape((v, h, convs[2].shape[1]))
+    pooled = np.empty((v, 2 * y.shape[2]), np.float32)
+    _norm_relu_pool(y, biases[2], gammas[2], betas[2], pooled)
+    return np.dot(pooled, out_w) + out_b
+
+
+@_jit
+def _linear_relu(x, w, b):  # pragma: no cover - compiled
+    y = np.dot(x, w) + b
+    return np.maximum(y, np.float32(0.0))
+
+
+@_jit
+def _encode(
+    states,
+    mask,
+    sizes,
+    targets,
+    lane_xy,
+    lane_k,
+    lane_v,
+    lane_idx,
+    lane_ok,
+    max_neighbours,
+    radius_m,
+    cnn,
+    mats,
+    vecs,
+    att,
+    mu,
+    sigma,
+):  # pragma: no cover - compiled
+    """The whole encoder (see :meth:`CpuTAE.encode`); ``cnn`` holds the history CNN's arrays, ``mats`` /
+    ``vecs`` the dense layers' weights and biases in the order of :attr:`CpuTAE.mats`."""
+    convs, biases, gammas, betas, cols0, cols1, cols2, out_w, out_b = cnn
+    actor = _actor(states, mask, convs, biases, gammas, betas, cols0, cols1, cols2, out_w, out_b)
+    proj = np.dot(actor, mats[0]) + vecs[0]
+    b = targets.shape[0]
+    c = actor.shape[1]
+    fused = np.empty((b, 3 * c + 3), np.float32)
+    lead = np.empty((b, 5), np.float32)
+    present = mask[:, mask.shape[1] - 1].copy()
+    _context(
+        states, present, sizes, targets, actor, proj, lane_xy, lane_k, lane_v, lane_idx, lane_ok, att,
+        max_neighbours, radius_m, fused, lead,
+    )  # fmt: skip
+    g = _linear_relu(fused, mats[1], vecs[1])
+    # the context x = g W + b only enters linear maps: the encoder trunk's first layer and the decoder's context
+    # projection are applied to g with the products folded (columns [hidden | decoder context])
+    xt = np.dot(g, mats[2]) + vecs[2]
+    width = mats[3].shape[0]
+    hidden = np.maximum(xt[:, :width], np.float32(0.0))
+    hidden = _linear_relu(hidden, mats[3], vecs[3])
+    heads = np.dot(hidden, mats[4]) + vecs[4]  # [B, 3 + 1 + G + decoder hidden (z_gauss's decoder term)]
+    g_dim = heads.shape[1] - 4 - (xt.shape[1] - width)
+    z_int = np.empty((b, 3), np.float32)
+    u = np.empty(b, np.float32)
+    for i in range(b):
+        top = max(heads[i, 0], heads[i, 1], heads[i, 2])
+        e0 = np.exp(heads[i, 0] - top)
+        e1 = np.exp(heads[i, 1] - top)
+        e2 = np.exp(heads[i, 2] - top)
+        total = e0 + e1 + e2
+        z_int[i, 0] = e0 / total
+        z_int[i, 1] = e1 / total
+        z_int[i, 2] = e2 / total
+        u[i] = heads[i, 3]
+        if lead[i, 2] > 0:
+            headway = min(max(lead[i, 0] / max(lead[i, 3], np.float32(0.5)), np.float32(0.3)), np.float32(20.0))
+            u[i] += (np.log(headway) - np.float32(mu)) / np.float32(sigma)
+    dec_base = heads[:, 4 + g_dim :] + xt[:, width:]
+    return lead, heads[:, :3].copy(), z_int, u, heads[:, 4 : 4 + g_dim].copy(), dec_base
+
+
+@_jit
+def _decode(dec_base, z_int, w_int, w2, b2, w3, b3, lead, u, v_given, mu, sigma, res_scale, n_sub):  # pragma: no cover
+    """Decoder layers and the car-following rollout -> (plans [B, F, 2] m relative, desired speeds [B] m/s)."""
+    h1 = np.maximum(dec_base + np.dot(z_int, w_int), np.float32(0.0))
+    raw = np.dot(_linear_relu(h1, w2, b2), w3) + b3
+    b_count = raw.shape[0]
+    f = (raw.shape[1] - 2) // 2
+    out = np.empty((b_count, f, 2))
+    v_desired = np.empty(b_count, np.float32)
+    horizon = f * DT_S
+    h = horizon / n_sub
+    coarse = np.empty(n_sub + 1)
+    lo = np.empty(f, np.int64)
+    frac = np.empty(f)
+    for j in range(f):
+        t = (j + 1) * DT_S / h
+        lo[j] = min(int(np.floor(t)), n_sub - 1)
+        frac[j] = t - lo[j]
+    for b in range(b_count):
+        decoded = np.float32(lead[b, 3] + np.float32(5.0) * np.tanh(raw[b, 2 * f]))
+        vd = decoded if np.isnan(v_given[b]) else np.float32(v_given[b])
+        v_desired[b] = vd
+        relax = np.float32(0.5) + np.float32(4.5) / (np.float32(1.0) + np.exp(-raw[b, 2 * f + 1]))
+        relax = max(np.float64(relax), h)
+        tau = np.float64(np.exp(np.float32(mu) + np.float32(sigma) * u[b]))
+        v = max(np.float64(lead[b, 3]), 0.0)
+        gap = np.float64(lead[b, 0])
+        lead_step = np.float64(lead[b, 1]) * h
+        x = 0.0
+        coarse[0] = 0.0
+        for i in range(n_sub):
+            acc = (min(np.float64(vd), max(gap, MIN_GAP_M) / tau) - v) / relax
+            limit = 3.0 if acc > 0 else 8.0  # soft limits: 3 tanh(a / 3) accelerating, 8 tanh(a / 8) braking
+            acc = limit * np.tanh(acc / limit)
+            v_next = max(v + acc * h, 0.0)
+            step = 0.5 * (v + v_next) * h
+            x = x + step
+            coarse[i + 1] = x
+            gap = gap + lead_step - step
+            v = v_next
+        for j in range(f):
+            k = lo[j]
+            out[b, j, 0] = coarse[k] * (1 - frac[j]) + coarse[k + 1] * frac[j] + raw[b, 2 * j] * res_scale
+            out[b, j, 1] = lead[b, 4] * np.float32((j + 1) * DT_S) + raw[b, 2 * j + 1] * res_scale
+    return out, v_desired
+
+
+# --- the model ------------------------------------------------------------------------------------------------
+def _fold(*mats: np.ndarray) -> np.ndarray:
+    """The product of weight matrices, computed in float64 and stored as float32."""
+    out = mats[0].astype(np.float64)
+    for m in mats[1:]:
+        out = out @ m.astype(np.float64)
+    return np.ascontiguousarray(out.astype(np.float32))
+
+
+class CpuTAE:
+    """A trained TAE's closed-loop inference on the CPU (float32 weights; no autograd, no torch operators).
+
+    Args:
+        model: a :class:`generators.tae.TAE` of the ``"tae"`` variant (its weights are copied; later changes to
+            the module are not seen).
+    """
+
+    def __init__(self, model: TAE) -> None:
+        if model.vanilla:
+            raise ValueError("CpuTAE needs a TAE with behavior latents, got the vanilla variant")
+        cfg = model.cfg
+        self.cfg = cfg
+        f = model.features
+        act = f.actor
+        if [int(cv.dilation[0]) for cv in act.convs] != [1, 2, 4] or [int(cv.kernel_size[0]) for cv in act.convs] != [
+            3
+        ] * 3:
+            raise ValueError("CpuTAE supports the history CNN of generators.tae.ActorNet (kernel 3, dilations 1, 2, 4)")
+        self._convs = tuple(
+            np.ascontiguousarray(_np(cv.weight).transpose(2, 1, 0).reshape(-1, cv.weight.shape[0]))  # [(tap, in), out]
+            for cv in act.convs
+        )
+        self._conv_vecs = tuple(
+            tuple(_np(p) for p in ps)
+            for ps in zip(
+                *[(cv.bias, nm.weight, nm.bias) for cv, nm in zip(act.convs, act.norms, strict=True)], strict=True
+            )
+        )
+        self._actor_out = (_np(act.out.weight).T.copy(), _np(act.out.bias))
+        am, aa = f.actor_map, f.actor_actor
+        c = cfg.actor_channels
+        lane_dim = am.k.weight.shape[1] - 2
+        self._lane_proj = (
+            _np(am.k.weight[:, :lane_dim]).T,
+            _np(am.k.bias),
+            _np(am.v.weight[:, :lane_dim]).T,
+            _np(am.v.bias),
+        )
+        self.att = np.ascontiguousarray(
+            np.concatenate(
+                [
+                    _np(am.k.weight[:, lane_dim:]).T,  # 0-1
+                    _np(am.v.weight[:, lane_dim:]).T,  # 2-3
+                    _np(am.null[0]),  # 4
+                    _np(aa.k.weight[:, c:]).T,  # 5-6
+                    _np(aa.null[0]),  # 7
+                    _np(aa.v.weight[:, c:]).T,  # 8-9
+                ]
+            )
+        )
+        # 0: every vehicle's actor-actor query (scaled), key, value and actor-map query (scaled)
+        proj_w = np.concatenate(
+            [_np(aa.q.weight).T * np.float32(aa.scale), _np(aa.k.weight[:, :c]).T, _np(aa.v.weight[:, :c]).T,
+             _np(am.q.weight).T * np.float32(am.scale)], axis=1)  # fmt: skip
+        proj_b = np.concatenate(
+            [
+                _np(aa.q.bias) * np.float32(aa.scale),
+                _np(aa.k.bias),
+                _np(aa.v.bias),
+                _np(am.q.bias) * np.float32(am.scale),
+            ]
+        )
+        # 1: the fusion layer's first linear; 2: its second folded into the trunk's first and the decoder context
+        f1, f2 = f.fuse[0], f.fuse[2]
+        t1, t2 = model.enc_trunk[0], model.enc_trunk[2]
+        dec = [model.decoder[0], model.decoder[2], model.decoder[4]]
+        w1 = _np(dec[0].weight).T  # rows: z_int (3), z_gauss (G), context (C)
+        g = cfg.gauss_dim
+        f2w, f2b = _np(f2.weight).T, _np(f2.bias)
+        x_w = [_fold(f2w, _np(t1.weight).T)]
+        x_b = [_fold(f2b[None], _np(t1.weight).T)[0] + _np(t1.bias)]
+        if model.dec_context is not None:
+            wc, bc, w_ctx = _np(model.dec_context.weight).T, _np(model.dec_context.bias), w1[3 + g :]
+            x_w.append(_fold(f2w, wc, w_ctx))
+            x_b.append(_fold((f2b @ wc + bc)[None], w_ctx)[0])
+        else:
+            x_w.append(np.zeros((f2w.shape[0], w1.shape[1]), np.float32))
+            x_b.append(np.zeros(w1.shape[1], np.float32))
+        # 4: the heads (intention 3, aggressiveness 1, gaussian G) and z_gauss's term in the decoder's first layer
+        heads = (model.enc_int, model.enc_agg, model.enc_gauss)
+        hw = np.concatenate([_np(h.weight).T for h in heads], 1)
+        hb = np.concatenate([_np(h.bias) for h in heads])
+        w_gauss = w1[3 : 3 + g]
+        heads_w = np.concatenate([hw, _fold(hw[:, 4:], w_gauss)], axis=1)
+        heads_b = np.concatenate([hb, _fold(hb[None, 4:], w_gauss)[0] + _np(dec[0].bias)])
+        #: the dense layers' weights and biases: projections, fusion, folded context, trunk, heads
+        self.mats = tuple(
+            np.ascontiguousarray(m)
+            for m in (proj_w, _np(f1.weight).T, np.concatenate(x_w, 1), _np(t2.weight).T, heads_w)
+        )
+        self.vecs = tuple(
+            np.ascontiguousarray(v) for v in (proj_b, _np(f1.bias), np.concatenate(x_b), _np(t2.bias), heads_b)
+        )
+        self._dec = (
+            np.ascontiguousarray(w1[:3]),
+            _np(dec[1].weight).T.copy(),
+            _np(dec[1].bias),
+            _np(dec[2].weight).T.copy(),
+            _np(dec[2].bias),
+        )
+        self.mu, self.sigma = float(cfg.agg_mu), float(cfg.agg_sigma)
+        self.n_sub = int(round(cfg.future_steps * DT_S / SUBSTEP_S))
+        self._buffers: dict[tuple[int, int], tuple[np.ndarray, ...]] = {}
+
+    def _cnn(self, v: int, h: int) -> tuple:
+        """The history CNN's arrays with im2col buffers [V, H, 3 * C_in] for V histories of H frames (reused
+        across calls of one shape)."""
+        key = (v, h)
+        if key not in self._buffers:
+            if len(self._buffers) >= 16:
+                self._buffers.pop(next(iter(self._buffers)))
+            self._buffers[key] = tuple(np.zeros((v, h, w.shape[0]), dtype=np.float32) for w in self._convs)
+        return (self._convs, *self._conv_vecs, *self._buffers[key], *self._actor_out)
+
+    def actor_features(self, states: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """The history CNN over every vehicle: states [V, H, 5] (float32), mask [V, H] bool -> [V, C]."""
+        states = np.ascontiguousarray(states, dtype=np.float32)
+        mask = np.ascontiguousarray(mask, dtype=np.bool_)
+        return _actor(states, mask, *self._cnn(*mask.shape))
+
+    def lane_keys(self, lane_feats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Actor-map keys and values, each [L, D], of a road's lane-segment features [L, lane_dim] (static:
+        compute once per road)."""
+        wk, bk, wv, bv = self._lane_proj
+        feats = np.asarray(lane_feats, dtype=np.float32)
+        return np.ascontiguousarray(feats @ wk + bk), np.ascontiguousarray(feats @ wv + bv)
+
+    def encode(
+        self,
+        states: np.ndarray,
+        mask: np.ndarray,
+        sizes: np.ndarray,
+        targets: np.ndarray,
+        lane_xy: np.ndarray,
+        lane_kv: tuple[np.ndarray, np.ndarray],
+        lane_idx: np.ndarray,
+        lane_ok: np.ndarray,
+        max_neighbours: int = 8,
+        neighbour_radius_m: float = 80.0,
+    ) -> dict[str, np.ndarray]:
+        """Context and latents of ``targets`` of one scene (as :func:`generators.tae.scene_context` followed by
+        :meth:`TAE.encode_features`).
+
+        Args:
+            states: [V, H, 5] world-frame x, y (m), vx, vy (m/s), heading (rad); mask [V, H] bool; sizes [V, 2]
+                length, width (m); targets [B] int rows.
+            lane_xy: [L, 2] lane-segment positions (m); lane_kv: :meth:`lane_keys` of those segments;
+            lane_idx, lane_ok: [B, M] each target's segments (indices into lane_xy) and their validity.
+
+        Returns:
+            The leader state ``lead`` [B, 5] (gap m, speed m/s, has, present vx, vy m/s) also as ``gap``,
+            ``speed``, ``has`` (bool) and ``v0`` [B, 2]; the latents ``int_logits`` [B, 3], ``z_int`` [B, 3],
+            ``u`` [B] (standard score of ln tau), ``z_gauss`` [B, G]; and ``dec_base`` [B, hidden], the decoder's
+            first layer on everything but z_int.
+        """
+        mask = np.ascontiguousarray(mask, dtype=np.bool_)
+        lead, logits, z_int, u, z_gauss, dec_base = _encode(
+            np.ascontiguousarray(states, dtype=np.float32),
+            mask,
+            np.ascontiguousarray(sizes, dtype=np.float32),
+            np.ascontiguousarray(targets, dtype=np.int64),
+            np.ascontiguousarray(lane_xy, dtype=np.float32),
+            lane_kv[0],
+            lane_kv[1],
+            np.ascontiguousarray(lane_idx, dtype=np.int64),
+            np.ascontiguousarray(lane_ok, dtype=np.bool_),
+            int(max_neighbours),
+            float(neighbour_radius_m),
+            self._cnn(*mask.shape),
+            self.mats,
+            self.vecs,
+            self.att,
+            self.mu,
+            self.sigma,
+        )
+        return {
+            "lead": lead,
+            "gap": lead[:, 0],
+            "speed": lead[:, 1],
+            "has": lead[:, 2] > 0,
+            "v0": lead[:, 3:5],
+            "int_logits": logits,
+            "z_int": z_int,
+            "u": u,
+            "z_gauss": z_gauss,
+            "dec_base": dec_base,
+        }
+
+    def decode(
+        self, enc: dict[str, np.ndarray], u: np.ndarray, z_int: np.ndarray, v_desired: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Future positions [B, F, 2] (m, relative to the present position, float64) and the desired speeds [B]
+        (m/s, float32) from an :meth:`encode` output with the behavior latents ``u`` [B] and ``z_int`` [B, 3].
+
+        ``v_desired`` [B] replaces the decoded desired speed where it is not NaN (as
+        :meth:`TAE.decode_with_speed`)."""
+        b = len(enc["lead"])
+        given = np.full(b, np.nan) if v_desired is None else np.ascontiguousarray(v_desired, dtype=np.float64)
+        return _decode(
+            np.ascontiguousarray(enc["dec_base"]),
+            np.ascontiguousarray(z_int, dtype=np.float32),
+            *self._dec,
+            np.ascontiguousarray(enc["lead"]),
+            np.ascontiguousarray(u, dtype=np.float32),
+            given,
+            self.mu,
+            self.sigma,
+            POS_SCALE_M / 10.0,
+            self.n_sub,
+        )
