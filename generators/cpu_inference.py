@@ -385,14 +385,45 @@ def _encode(
 
 
 @_jit
-def _decode(dec_base, z_int, w_int, w2, b2, w3, b3, lead, u, v_given, mu, sigma, res_scale, n_sub):  # pragma: no cover
-    """Decoder layers and the car-following rollout -> (plans [B, F, 2] m relative, desired speeds [B] m/s)."""
-    h1 = np.maximum(dec_base + np.dot(z_int, w_int), np.float32(0.0))
+def _decode(
+    dec_base,
+    z_enc,
+    u_enc,
+    u_fixed,
+    intention,
+    v_given,
+    origin,
+    w_int,
+    w2,
+    b2,
+    w3,
+    b3,
+    lead,
+    mu,
+    sigma,
+    res_scale,
+    n_sub,
+):  # pragma: no cover - compiled
+    """Behavior latents, decoder layers and the car-following rollout -> (plans [B, F, 2] in the frame of
+    ``origin`` [B, 2] (m), desired speeds [B] (m/s), finite [B] bool); see :meth:`CpuTAE.decode`."""
+    b_count, width = dec_base.shape
+    h1 = np.empty((b_count, width), np.float32)
+    u = np.empty(b_count, np.float32)
+    for b in range(b_count):
+        u[b] = u_enc[b] if np.isnan(u_fixed[b]) else np.float32(u_fixed[b])
+        for j in range(width):
+            h1[b, j] = dec_base[b, j]
+        for k in range(3):
+            zk = z_enc[b, k] if intention[b] < 0 else (np.float32(1.0) if intention[b] == k else np.float32(0.0))
+            for j in range(width):
+                h1[b, j] += zk * w_int[k, j]
+        for j in range(width):
+            h1[b, j] = max(h1[b, j], np.float32(0.0))
     raw = np.dot(_linear_relu(h1, w2, b2), w3) + b3
-    b_count = raw.shape[0]
     f = (raw.shape[1] - 2) // 2
     out = np.empty((b_count, f, 2))
     v_desired = np.empty(b_count, np.float32)
+    finite = np.ones(b_count, np.bool_)
     horizon = f * DT_S
     h = horizon / n_sub
     coarse = np.empty(n_sub + 1)
@@ -424,11 +455,45 @@ def _decode(dec_base, z_int, w_int, w2, b2, w3, b3, lead, u, v_given, mu, sigma,
             coarse[i + 1] = x
             gap = gap + lead_step - step
             v = v_next
+        ox = origin[b, 0]
+        oy = origin[b, 1]
         for j in range(f):
             k = lo[j]
-            out[b, j, 0] = coarse[k] * (1 - frac[j]) + coarse[k + 1] * frac[j] + raw[b, 2 * j] * res_scale
-            out[b, j, 1] = lead[b, 4] * np.float32((j + 1) * DT_S) + raw[b, 2 * j + 1] * res_scale
-    return out, v_desired
+            px = coarse[k] * (1 - frac[j]) + coarse[k + 1] * frac[j] + raw[b, 2 * j] * res_scale + ox
+            py = lead[b, 4] * np.float32((j + 1) * DT_S) + raw[b, 2 * j + 1] * res_scale + oy
+            out[b, j, 0] = px
+            out[b, j, 1] = py
+            if not (np.isfinite(px) and np.isfinite(py)):
+                finite[b] = False
+        if not np.isfinite(u_enc[b]):
+            finite[b] = False
+    return out, v_desired, finite
+
+
+@_jit
+def lane_windows(lane_x, lane_y, pos, lo, hi, radius_m, max_nodes):  # pragma: no cover - compiled
+    """Each target's lane nodes within ``radius_m`` among the x-sorted nodes ``lane_x``, ``lane_y`` [L] of the
+    crop [lo, hi): indices into the crop [B, max_nodes] (int64), validity [B, max_nodes] and whether some target
+    has more nodes in its x window than ``max_nodes`` (then the windows are incomplete: pick by distance instead).
+    ``pos`` [B, 2] are the targets' positions (m)."""
+    b_count = pos.shape[0]
+    xs = lane_x[lo:hi]
+    idx = np.empty((b_count, max_nodes), np.int64)
+    ok = np.empty((b_count, max_nodes), np.bool_)
+    overflow = False
+    last = max(hi - lo - 1, 0)
+    for b in range(b_count):
+        start = np.searchsorted(xs, pos[b, 0] - radius_m, side="left")
+        stop = np.searchsorted(xs, pos[b, 0] + radius_m, side="right")
+        if stop - start > max_nodes:
+            overflow = True
+        for j in range(max_nodes):
+            i = min(start + j, last)
+            idx[b, j] = i
+            dx = lane_x[lo + i] - pos[b, 0]
+            dy = lane_y[lo + i] - pos[b, 1]
+            ok[b, j] = start + j < stop and np.sqrt(dx * dx + dy * dy) <= radius_m
+    return idx, ok, overflow
 
 
 # --- the model ------------------------------------------------------------------------------------------------
@@ -630,22 +695,37 @@ class CpuTAE:
         }
 
     def decode(
-        self, enc: dict[str, np.ndarray], u: np.ndarray, z_int: np.ndarray, v_desired: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Future positions [B, F, 2] (m, relative to the present position, float64) and the desired speeds [B]
-        (m/s, float32) from an :meth:`encode` output with the behavior latents ``u`` [B] and ``z_int`` [B, 3].
+        self,
+        enc: dict[str, np.ndarray],
+        u_fixed: np.ndarray,
+        intention: np.ndarray,
+        v_desired: np.ndarray | None = None,
+        origin: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Plans from an :meth:`encode` output with the episode's behavior latents.
 
-        ``v_desired`` [B] replaces the decoded desired speed where it is not NaN (as
-        :meth:`TAE.decode_with_speed`)."""
+        Args:
+            u_fixed: [B] standard score of ln tau to decode with (NaN = the encoded ``u``).
+            intention: [B] int, 0 keep / 1 left / 2 right forced as one-hot, -1 = the encoded probabilities.
+            v_desired: [B] desired speeds (m/s) replacing the decoded ones where not NaN (None = all decoded).
+            origin: [B, 2] added to the plans (m; None = plans relative to the present positions).
+
+        Returns:
+            Plans [B, F, 2] (m, float64), the desired speeds decoded with [B] (m/s, float32), and [B] bool
+            whether each plan and the encoded score are finite.
+        """
         b = len(enc["lead"])
         given = np.full(b, np.nan) if v_desired is None else np.ascontiguousarray(v_desired, dtype=np.float64)
         return _decode(
-            np.ascontiguousarray(enc["dec_base"]),
-            np.ascontiguousarray(z_int, dtype=np.float32),
-            *self._dec,
-            np.ascontiguousarray(enc["lead"]),
-            np.ascontiguousarray(u, dtype=np.float32),
+            enc["dec_base"],
+            enc["z_int"],
+            enc["u"],
+            np.ascontiguousarray(u_fixed, dtype=np.float64),
+            np.ascontiguousarray(intention, dtype=np.int64),
             given,
+            np.zeros((b, 2)) if origin is None else np.ascontiguousarray(origin, dtype=np.float64),
+            *self._dec,
+            enc["lead"],
             self.mu,
             self.sigma,
             POS_SCALE_M / 10.0,

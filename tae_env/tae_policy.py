@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from generators.cpu_inference import CpuTAE
+from generators.cpu_inference import CpuTAE, lane_windows
 from generators.lane_graph import from_highway_network
 from generators.tae import TAE, encode_lane_graph, scene_context
 
@@ -210,7 +210,6 @@ class TAEPolicy:
         w = probs * np.sqrt(self.intention_prior)[None, :]
         return w / w.sum(axis=1, keepdims=True)
 
-    @torch.inference_mode()
     def encode(self, states: np.ndarray, mask: np.ndarray, sizes: np.ndarray, targets: np.ndarray) -> dict:
         """Context features and latents of ``targets`` (the encoder half of :meth:`plan`).
 
@@ -225,7 +224,6 @@ class TAEPolicy:
             :meth:`calibrated_intentions`) as numpy arrays.
         """
         targets = np.asarray(targets)
-        b = len(targets)
         tx = states[targets, -1, 0]
         lo = int(np.searchsorted(self.lane_x, tx.min() - LANE_CROP_M, side="left"))
         hi = int(np.searchsorted(self.lane_x, tx.max() + LANE_CROP_M, side="right"))
@@ -233,8 +231,10 @@ class TAEPolicy:
             if hi <= lo:  # no lane node near the targets: a one-node crop whose node is out of reach
                 lo = min(lo, len(self.lane_x) - 1)
                 hi = lo + 1
-            pos = states[targets, -1, :2]
-            idx, ok = self._lane_windows(pos, lo, hi) or self._nearest_lanes(pos, lo, hi)
+            pos = np.ascontiguousarray(states[targets, -1, :2])
+            idx, ok, overflow = lane_windows(self.lane_x, self.lane_y, pos, lo, hi, LANE_RADIUS_M, MAX_LANE_NODES)
+            if overflow:
+                idx, ok = self._nearest_lanes(pos, lo, hi)
             lane_kv = (self.cpu_lane_kv[0][lo:hi], self.cpu_lane_kv[1][lo:hi])
             enc = self.cpu.encode(states, mask, sizes, targets, self.lane_xy[lo:hi], lane_kv, idx, ok)
             probs = enc["z_int"].astype(np.float64)
@@ -246,6 +246,14 @@ class TAEPolicy:
                 "intention_probs": probs,
                 "window_intention_probs": self.calibrated_intentions(probs),
             }
+        with torch.inference_mode():
+            return self._encode_torch(states, mask, sizes, targets, lo, hi)
+
+    def _encode_torch(
+        self, states: np.ndarray, mask: np.ndarray, sizes: np.ndarray, targets: np.ndarray, lo: int, hi: int
+    ) -> dict:
+        """:meth:`encode` with the torch module, on the lane crop [lo, hi)."""
+        b = len(targets)
         if self.traced:
             # pad targets and the lane crop to buckets, so that a few traces serve all replans
             b_pad = -(-b // TARGET_BUCKET) * TARGET_BUCKET
@@ -302,7 +310,6 @@ class TAEPolicy:
         out["latents"] = {k: v[mask] for k, v in ctx["latents"].items()}
         return out
 
-    @torch.inference_mode()
     def decode(
         self, ctx: dict, u_fixed: np.ndarray, intention: np.ndarray, v_desired: np.ndarray | None = None
     ) -> dict[str, np.ndarray]:
@@ -319,6 +326,13 @@ class TAEPolicy:
         """
         if "cpu" in ctx:
             return self._decode_cpu(ctx, u_fixed, intention, v_desired)
+        with torch.inference_mode():
+            return self._decode_torch(ctx, u_fixed, intention, v_desired)
+
+    def _decode_torch(
+        self, ctx: dict, u_fixed: np.ndarray, intention: np.ndarray, v_desired: np.ndarray | None
+    ) -> dict[str, np.ndarray]:
+        """:meth:`decode` of a context made by a torch backend."""
         enc = ctx["latents"]
         u_enc = enc["u"][:, 0]
         uf = torch.as_tensor(u_fixed, dtype=torch.float32)
@@ -353,14 +367,7 @@ class TAEPolicy:
         self, ctx: dict, u_fixed: np.ndarray, intention: np.ndarray, v_desired: np.ndarray | None
     ) -> dict[str, np.ndarray]:
         """:meth:`decode` of a context made by the ``"cpu"`` backend."""
-        enc = ctx["cpu"]
-        u_fixed = np.asarray(u_fixed, dtype=np.float32)
-        u = np.where(np.isnan(u_fixed), enc["u"], u_fixed)
-        forced = np.asarray(intention, dtype=np.int64)
-        z_int = np.where((forced >= 0)[:, None], self._eye[np.maximum(forced, 0)], enc["z_int"])
-        rel, vd = self.cpu.decode(enc, u, z_int, v_desired)
-        plan = rel + ctx["origin"][:, None, :]
-        finite = np.isfinite(plan).all(axis=(1, 2)) & np.isfinite(ctx["u"])
+        plan, vd, finite = self.cpu.decode(ctx["cpu"], u_fixed, intention, v_desired, origin=ctx["origin"])
         return {
             "plan": plan,
             "u": ctx["u"],

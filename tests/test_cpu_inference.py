@@ -77,17 +77,38 @@ def test_cpu_twin_matches_torch(config, vehicles):
     np.testing.assert_allclose(enc["z_int"], z["z_int"].numpy(), atol=1e-5)
     np.testing.assert_allclose(enc["u"], z["u"][:, 0].numpy(), atol=1e-5)
     np.testing.assert_allclose(enc["z_gauss"], z["z_gauss"].numpy(), atol=1e-5)
-    # decode with forced intentions, shifted scores and some given desired speeds
-    z_int = np.eye(3, dtype=np.float32)[np.arange(b) % 3]
-    u = enc["u"] + np.float32(0.7)
+    # decode with encoded and forced intentions, encoded and shifted scores, decoded and given desired speeds
+    intention = np.arange(b) % 4 - 1
+    z_int = np.where((intention >= 0)[:, None], np.eye(3, dtype=np.float32)[np.maximum(intention, 0)], enc["z_int"])
+    u_fixed = np.where(np.arange(b) % 3 == 0, np.nan, enc["u"] + 0.7)
+    u = np.where(np.isnan(u_fixed), enc["u"], u_fixed).astype(np.float32)
     given = np.where(np.arange(b) % 2 == 0, np.nan, 27.0)
     with torch.inference_mode():
         latents = {"z_int": torch.from_numpy(z_int), "u": torch.from_numpy(u)[:, None], "z_gauss": z["z_gauss"]}
         ref, ref_vd = model.decode_with_speed(latents, x, lead, torch.tensor(given, dtype=torch.float32))
-    plan, vd = twin.decode(enc, u, z_int, given)
-    assert plan.shape == (b, config.future_steps, 2) and plan.dtype == np.float64
-    np.testing.assert_allclose(plan, ref.numpy(), atol=1e-4)
+    origin = states[targets, -1, :2].astype(np.float64)
+    plan, vd, finite = twin.decode(enc, u_fixed, intention, given, origin=origin)
+    assert plan.shape == (b, config.future_steps, 2) and plan.dtype == np.float64 and finite.all()
+    np.testing.assert_allclose(plan, ref.numpy() + origin[:, None, :], atol=1e-3)
+    np.testing.assert_allclose(twin.decode(enc, u_fixed, intention, given)[0], ref.numpy(), atol=1e-4)
     np.testing.assert_allclose(vd, ref_vd.numpy(), atol=1e-5)
+    enc["u"][0] = np.nan  # a non-finite encoding is reported as such
+    assert not twin.decode(enc, u_fixed, intention, given)[2][0]
+
+
+def test_lane_windows_cover_the_nodes_within_reach():
+    from generators.cpu_inference import lane_windows
+
+    lane_x = np.repeat(np.arange(30) * 10.0, 2)
+    lane_y = np.tile([0.0, 4.0], 30)
+    pos = np.array([[100.0, 0.0], [5.0, 4.0]])
+    idx, ok, overflow = lane_windows(lane_x, lane_y, pos, 4, 60, 25.0, 16)
+    assert not overflow
+    for b in range(2):
+        got = sorted(4 + idx[b][ok[b]])
+        want = [i for i in range(4, 60) if np.hypot(lane_x[i] - pos[b, 0], lane_y[i] - pos[b, 1]) <= 25.0]
+        assert got == want
+    assert lane_windows(lane_x, lane_y, pos, 0, 60, 25.0, 4)[2]  # more nodes in reach than taken
 
 
 def test_cpu_twin_refuses_the_vanilla_variant():
