@@ -44,7 +44,8 @@ NOTES = [
     "Reset time (when an episode ends) counts in the wall clock; the first reset of each env and env construction "
     "are not timed.",
     "Same ego actions for every env: seeded random DiscreteMetaAction ints; reset seeds from the same generator.",
-    "Rendering off; TAE-Stress-v0 uses 1 torch thread (its default torch_threads).",
+    "Rendering off; TAE-Stress-v0 uses 1 torch and BLAS thread (its default torch_threads) and its default "
+    "inference backend (cpu).",
     "TAE-Stress-v0 also ends an episode when the ego leaves the road (its offroad_terminal default True; "
     "highway-env's is False); the episode ends per env are in terminated / truncated.",
 ]
