@@ -4,8 +4,9 @@ Times on ONE thread (torch and BLAS), all in one process:
 
 - the environment's replan: :meth:`tae_env.tae_policy.TAEPolicy.plan` (encode + decode of every TAE vehicle, with
   the lane graph's static encoding cached per road, as the env runs it) in a TAE-Stress-v0 scene of N vehicles, for
-  each inference backend (``cpu``, ``torchscript``, ``eager``), interleaved call by call; the acceptance figure is
-  the ``cpu`` backend's median;
+  each inference backend (``cpu``, ``torchscript``, ``eager``), in rounds of 20 consecutive calls per backend; the
+  acceptance figure is the ``cpu`` backend's median, and the first call of each burst (after the other backends'
+  work, with colder caches) is reported apart;
 - on one frame of a synthetic highway scene with N vehicles: (a) the torch closed-loop path
   (:func:`generators.tae.scene_context` + encode + decode, all agents at once), with the lane-graph encoding computed
   in the call and cached, (b) the per-window batched path over the same agents' dataset windows, (c) N batch-1
@@ -88,9 +89,12 @@ def env_scene(agents: int, seed: int = 0, steps: int = 3) -> dict:
     }
 
 
-def replan_ms(model: TAE, agents: int, repeats: int, backends=("cpu", "torchscript", "eager")) -> dict:
-    """Median and 10 % quantile (ms) of the env's replan per backend, interleaved call by call, plus the largest
-    plan difference (m) of each backend from ``eager``."""
+def replan_ms(model: TAE, agents: int, rounds: int, burst: int = 20, backends=("cpu", "torchscript", "eager")) -> dict:
+    """The env's replan per backend: in each round every backend makes ``burst`` consecutive calls, each timed
+    (the backends' order rotates between rounds), so noise on the host hits all alike. Returns the median and 10 %
+    quantile (ms) over all those calls; the same after other work (``cold``: the first call of each burst, which
+    follows the other backends' calls, as a replan in the env follows five simulation frames); and the largest plan
+    difference (m) of each backend from ``eager``."""
     from tae_env.tae_policy import TAEPolicy
 
     sc = env_scene(agents)
@@ -106,17 +110,26 @@ def replan_ms(model: TAE, agents: int, repeats: int, backends=("cpu", "torchscri
         for p in policies.values():
             call(p)
     times: dict[str, list[float]] = {b: [] for b in backends}
-    for _ in range(repeats):
-        for b, p in policies.items():
-            t0 = time.perf_counter()
-            call(p)
-            times[b].append(time.perf_counter() - t0)
+    cold: dict[str, list[float]] = {b: [] for b in backends}
+    order = list(backends)
+    for r in range(rounds):
+        for b in order[r % len(order) :] + order[: r % len(order)]:
+            for i in range(burst):
+                t0 = time.perf_counter()
+                call(policies[b])
+                dt = time.perf_counter() - t0
+                times[b].append(dt)
+                if i == 0:
+                    cold[b].append(dt)
     ref = plans.get("eager")
     return {
         "targets": n,
         "vehicles": sc["vehicles"],
+        "rounds": rounds,
+        "burst": burst,
         "median_ms": {b: 1000.0 * float(np.median(t)) for b, t in times.items()},
         "p10_ms": {b: 1000.0 * float(np.quantile(t, 0.1)) for b, t in times.items()},
+        "cold_median_ms": {b: 1000.0 * float(np.median(t)) for b, t in cold.items()},
         "max_plan_difference_from_eager_m": {
             b: float(np.abs(plans[b] - ref).max()) for b in backends if ref is not None and b != "eager"
         },
@@ -172,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
         for b in singles:
             model(b)
 
-    replan = replan_ms(model, args.agents, max(args.repeats, 200))
+    replan = replan_ms(model, args.agents, rounds=max(args.repeats // 10, 20))
     with torch.inference_mode():
         scene_ms = _median_ms(closed_loop, args.repeats)
         scene_cached_ms = _median_ms(lambda: closed_loop(cached), args.repeats)
@@ -196,11 +209,11 @@ def main(argv: list[str] | None = None) -> int:
         "per_agent_calls_ms": single_ms,
         "per_agent_over_scene_batched": single_ms / scene_ms,
     }
-    med = replan["median_ms"]
+    med, cold = replan["median_ms"], replan["cold_median_ms"]
     print(
         f"env replan of {replan['targets']} TAE vehicles, median ms: "
-        + ", ".join(f"{b} {v:.3f}" for b, v in med.items())
-        + f" (target: cpu <= 1 ms: {'met' if med['cpu'] <= 1.0 else 'not met'})",
+        + ", ".join(f"{b} {v:.3f} (after other work {cold[b]:.3f})" for b, v in med.items())
+        + f"; target cpu <= 1 ms: {'met' if med['cpu'] <= 1.0 else 'not met'}",
         flush=True,
     )
     publish(result, args.json)

@@ -34,88 +34,85 @@ def _np(t: torch.Tensor) -> np.ndarray:
 
 # --- compiled kernels -----------------------------------------------------------------------------------------
 @_jit
-def _taps(cols, v, width, dil):  # pragma: no cover - compiled
-    """Fill taps 0 and 2 of an im2col [V, H, 3 * width] from its middle tap: ``cols[v, t, k * width + c]`` holds
-    channel c of frame ``t + (k - 1) * dil`` (zero outside the history)."""
+def _put_row(cols, v, t, width, dil, row):  # pragma: no cover - compiled
+    """Write frame t's channels ``row`` [width] into the im2col [V, H, 3 * width + 1] of a kernel-3 convolution of
+    dilation ``dil``: ``cols[v, t', k * width + c]`` holds channel c of frame ``t' + (k - 1) * dil``. The rows out of
+    the history (zero padding) and the last column (ones, for the bias) are never written: the buffers are made
+    with them (:meth:`CpuTAE._cnn`)."""
     h = cols.shape[1]
-    for t in range(h):
-        if t >= dil:
-            for c in range(width):
-                cols[v, t, c] = cols[v, t - dil, width + c]
-        else:
-            for c in range(width):
-                cols[v, t, c] = 0.0
-        if t + dil < h:
-            for c in range(width):
-                cols[v, t, 2 * width + c] = cols[v, t + dil, width + c]
-        else:
-            for c in range(width):
-                cols[v, t, 2 * width + c] = 0.0
+    for c in range(width):
+        cols[v, t, width + c] = row[c]
+    if t + dil < h:
+        for c in range(width):
+            cols[v, t + dil, c] = row[c]
+    if t >= dil:
+        for c in range(width):
+            cols[v, t - dil, 2 * width + c] = row[c]
 
 
 @_jit
 def _input_cols(states, mask, pos_scale, speed_scale, cols):  # pragma: no cover - compiled
     """The history CNN's input of every vehicle (x, y relative to the present position / pos_scale, vx, vy /
-    speed_scale, cos and sin of heading, all masked, then the mask) as the first layer's im2col [V, H, 21]."""
+    speed_scale, cos and sin of heading, all masked, then the mask) into the first layer's im2col [V, H, 22]."""
     v_count, h = mask.shape
+    row = np.empty(7, np.float32)
     for v in range(v_count):
         x0 = states[v, h - 1, 0]
         y0 = states[v, h - 1, 1]
         for t in range(h):
             m = np.float32(1.0) if mask[v, t] else np.float32(0.0)
-            cols[v, t, 7] = (states[v, t, 0] - x0) * pos_scale * m
-            cols[v, t, 8] = (states[v, t, 1] - y0) * pos_scale * m
-            cols[v, t, 9] = states[v, t, 2] * speed_scale * m
-            cols[v, t, 10] = states[v, t, 3] * speed_scale * m
-            cols[v, t, 11] = np.cos(states[v, t, 4]) * m
-            cols[v, t, 12] = np.sin(states[v, t, 4]) * m
-            cols[v, t, 13] = m
-        _taps(cols, v, 7, 1)
+            row[0] = (states[v, t, 0] - x0) * pos_scale * m
+            row[1] = (states[v, t, 1] - y0) * pos_scale * m
+            row[2] = states[v, t, 2] * speed_scale * m
+            row[3] = states[v, t, 3] * speed_scale * m
+            row[4] = np.cos(states[v, t, 4]) * m
+            row[5] = np.sin(states[v, t, 4]) * m
+            row[6] = m
+            _put_row(cols, v, t, 7, 1, row)
 
 
 @_jit
-def _norm_affine(y, bias, gamma, beta, v, scale, shift):  # pragma: no cover - compiled
-    """GroupNorm (one group) of ``y[v] + bias`` as a per-channel affine map: normalized = y * scale + shift."""
-    h, c = y.shape[1], y.shape[2]
+def _norm_affine(y, gamma, beta, v, scale, shift):  # pragma: no cover - compiled
+    """GroupNorm (one group) of ``y[v]`` [H, C] (bias included) as a per-channel affine map y * scale + shift."""
+    flat = y[v].ravel()
+    n = flat.shape[0]
     s = 0.0
-    for t in range(h):
-        for k in range(c):
-            s += y[v, t, k] + bias[k]
-    mean = s / (h * c)
     q = 0.0
-    for t in range(h):
-        for k in range(c):
-            d = y[v, t, k] + bias[k] - mean
-            q += d * d
-    inv = 1.0 / np.sqrt(q / (h * c) + GROUP_NORM_EPS)
-    for k in range(c):
+    for i in range(n):
+        val = np.float64(flat[i])
+        s += val
+        q += val * val
+    mean = s / n
+    inv = 1.0 / np.sqrt(max(q / n - mean * mean, 0.0) + GROUP_NORM_EPS)
+    for k in range(scale.shape[0]):
         scale[k] = inv * gamma[k]
-        shift[k] = beta[k] + (bias[k] - mean) * inv * gamma[k]
+        shift[k] = beta[k] - mean * inv * gamma[k]
 
 
 @_jit
-def _norm_relu_cols(y, bias, gamma, beta, dil, cols):  # pragma: no cover - compiled
-    """Bias, group norm and ReLU of a convolution's output y [V, H, C], written as the next layer's im2col."""
+def _norm_relu_cols(y, gamma, beta, dil, cols):  # pragma: no cover - compiled
+    """Group norm and ReLU of a convolution's output y [V, H, C], written as the next layer's im2col."""
     v_count, h, c = y.shape
     scale = np.empty(c, np.float32)
     shift = np.empty(c, np.float32)
+    row = np.empty(c, np.float32)
     for v in range(v_count):
-        _norm_affine(y, bias, gamma, beta, v, scale, shift)
+        _norm_affine(y, gamma, beta, v, scale, shift)
         for t in range(h):
             for k in range(c):
-                cols[v, t, c + k] = max(y[v, t, k] * scale[k] + shift[k], np.float32(0.0))
-        _taps(cols, v, c, dil)
+                row[k] = max(y[v, t, k] * scale[k] + shift[k], np.float32(0.0))
+            _put_row(cols, v, t, c, dil, row)
 
 
 @_jit
-def _norm_relu_pool(y, bias, gamma, beta, pooled):  # pragma: no cover - compiled
-    """Bias, group norm and ReLU of the last convolution, pooled as [last frame, mean over frames] [V, 2C]."""
+def _norm_relu_pool(y, gamma, beta, pooled):  # pragma: no cover - compiled
+    """Group norm and ReLU of the last convolution, pooled as [last frame, mean over frames] [V, 2C]."""
     v_count, h, c = y.shape
     scale = np.empty(c, np.float32)
     shift = np.empty(c, np.float32)
     acc = np.empty(c, np.float32)
     for v in range(v_count):
-        _norm_affine(y, bias, gamma, beta, v, scale, shift)
+        _norm_affine(y, gamma, beta, v, scale, shift)
         acc[:] = 0.0
         for t in range(h):
             for k in range(c):
@@ -126,27 +123,28 @@ def _norm_relu_pool(y, bias, gamma, beta, pooled):  # pragma: no cover - compile
 
 
 @_jit
-def _attend(q, keys, values, null, rel_k, rel_v, key_rows, rel_x, rel_y, ok, out):  # pragma: no cover - compiled
-    """One query's attention: q [D] (scaled) over the null key and the valid ``keys[key_rows[n]]`` shifted by
-    ``rel_k`` [2, D] times the relative position (rel_x[n], rel_y[n]); the result [D] is written to ``out``."""
-    d = q.shape[0]
-    n = key_rows.shape[0]
+def _attend(queries, qrow, keys, values, att, base, key_rows, n, rel_x, rel_y, ok, logits, out):  # pragma: no cover
+    """One query's attention: ``queries[qrow]`` [D] (scaled) over the null key and the valid ``keys[key_rows[i]]``
+    (i < n) shifted by the relative-position weights times (rel_x[i], rel_y[i]); ``att`` rows ``base`` + 0-1 are
+    the keys' relative-position weights, + 2-3 the values', + 4 the null key. The result [D] goes to ``out``;
+    ``logits`` is scratch space of at least n."""
+    d = queries.shape[1]
     qx = np.float32(0.0)
     qy = np.float32(0.0)
     top = np.float32(0.0)
     for j in range(d):
-        qx += q[j] * rel_k[0, j]
-        qy += q[j] * rel_k[1, j]
-        top += q[j] * null[j]
+        q = queries[qrow, j]
+        qx += q * att[base, j]
+        qy += q * att[base + 1, j]
+        top += q * att[base + 4, j]
     null_logit = top
-    logits = np.empty(n, np.float32)
     for i in range(n):
         if not ok[i]:
             continue
         row = key_rows[i]
         s = np.float32(qx * rel_x[i] + qy * rel_y[i])
         for j in range(d):
-            s += q[j] * keys[row, j]
+            s += queries[qrow, j] * keys[row, j]
         logits[i] = s
         top = max(top, s)
     w_null = np.exp(null_logit - top)
@@ -154,7 +152,7 @@ def _attend(q, keys, values, null, rel_k, rel_v, key_rows, rel_x, rel_y, ok, out
     mx = np.float32(0.0)
     my = np.float32(0.0)
     for j in range(d):
-        out[j] = w_null * null[j]
+        out[j] = w_null * att[base + 4, j]
     for i in range(n):
         if not ok[i]:
             continue
@@ -165,8 +163,9 @@ def _attend(q, keys, values, null, rel_k, rel_v, key_rows, rel_x, rel_y, ok, out
         row = key_rows[i]
         for j in range(d):
             out[j] += w * values[row, j]
+    inv = np.float32(1.0) / total
     for j in range(d):
-        out[j] = (out[j] + mx * rel_v[0, j] + my * rel_v[1, j]) / total
+        out[j] = (out[j] + mx * att[base + 2, j] + my * att[base + 3, j]) * inv
 
 
 @_jit
@@ -176,7 +175,10 @@ def _context(
     sizes,
     targets,
     actor,
-    proj,
+    q_map,
+    q_nbr,
+    k_nbr,
+    v_nbr,
     lane_xy,
     lane_k,
     lane_v,
@@ -191,13 +193,14 @@ def _context(
     """Per target: neighbours, leader, actor-map and actor-actor attention; writes the fusion layer's input
     ``fused`` [B, 3C + 3] and the leader state ``lead`` [B, 5] (gap m, speed m/s, has, vx, vy m/s).
 
-    ``proj`` [V, 4D]: every vehicle's actor-actor query, key and value and its actor-map query (biases and scales
-    included); ``att`` [10, D]: the relative-position rows of the actor-map keys (0-1) and values (2-3), its null
-    key (4), then the actor-actor ones: keys (5-6), null key (7), values (8-9)."""
+    ``q_map`` [V, D]: every vehicle's actor-map query; ``q_nbr``, ``k_nbr``, ``v_nbr`` [V, D]: its actor-actor
+    query, key and value (biases and scales included); ``att`` [10, D]: the relative-position rows of the actor-map
+    keys (0-1) and values (2-3) and its null key (4), then the same for actor-actor (5-9)."""
     b_count = targets.shape[0]
     v_count, h = states.shape[0], states.shape[1]
     c = actor.shape[1]
-    d = proj.shape[1] // 4
+    d = q_map.shape[1]
+    ctx = np.empty(d, np.float32)
     nbr = np.empty(max_neighbours, np.int64)
     nbr_d2 = np.empty(max_neighbours)
     rel_x = np.empty(max_neighbours, np.float32)
@@ -206,8 +209,16 @@ def _context(
     m = lane_idx.shape[1]
     lane_rx = np.empty(m, np.float32)
     lane_ry = np.empty(m, np.float32)
+    lane_rows = np.empty(m, np.int64)
+    lane_valid = np.empty(m, np.bool_)
+    logits = np.empty(max(m, max_neighbours), np.float32)
     r2 = radius_m * radius_m
     inv_scale = np.float32(1.0 / POS_SCALE_M)
+    px = np.empty(v_count, np.float32)  # present positions, contiguous for the neighbour scans
+    py = np.empty(v_count, np.float32)
+    for v in range(v_count):
+        px[v] = states[v, h - 1, 0]
+        py[v] = states[v, h - 1, 1]
     for b in range(b_count):
         tv = targets[b]
         tx = states[tv, h - 1, 0]
@@ -217,8 +228,8 @@ def _context(
         for v in range(v_count):
             if v == tv or not present[v]:
                 continue
-            dx = states[v, h - 1, 0] - tx
-            dy = states[v, h - 1, 1] - ty
+            dx = px[v] - tx
+            dy = py[v] - ty
             d2 = dx * dx + dy * dy
             if d2 > r2:
                 continue
@@ -238,8 +249,8 @@ def _context(
         best = -1
         best_dx = np.inf
         for i in range(count):
-            dx = states[nbr[i], h - 1, 0] - tx
-            dy = states[nbr[i], h - 1, 1] - ty
+            dx = px[nbr[i]] - tx
+            dy = py[nbr[i]] - ty
             rel_x[i] = dx * inv_scale
             rel_y[i] = dy * inv_scale
             if dx > 0 and abs(dy) < LEADER_LATERAL_M and dx < best_dx:
@@ -270,49 +281,32 @@ def _context(
         # actor-map attention over the target's lane segments, actor-actor over its neighbours
         for i in range(m):
             row = lane_idx[b, i]
+            lane_rows[i] = row
+            lane_valid[i] = lane_ok[b, i]
             lane_rx[i] = (lane_xy[row, 0] - tx) * inv_scale
             lane_ry[i] = (lane_xy[row, 1] - ty) * inv_scale
-        _attend(
-            proj[tv, 3 * d :],
-            lane_k,
-            lane_v,
-            att[4],
-            att[0:2],
-            att[2:4],
-            lane_idx[b],
-            lane_rx,
-            lane_ry,
-            lane_ok[b],
-            fused[b, c : c + d],
-        )
-        _attend(
-            proj[tv, :d],
-            proj[:, d : 2 * d],
-            proj[:, 2 * d : 3 * d],
-            att[7],
-            att[5:7],
-            att[8:10],
-            nbr[:count],
-            rel_x[:count],
-            rel_y[:count],
-            nbr_ok[:count],
-            fused[b, c + d : c + 2 * d],
-        )
+        _attend(q_map, tv, lane_k, lane_v, att, 0, lane_rows, m, lane_rx, lane_ry, lane_valid, logits, ctx)
+        for j in range(d):
+            fused[b, c + j] = ctx[j]
+        _attend(q_nbr, tv, k_nbr, v_nbr, att, 5, nbr, count, rel_x, rel_y, nbr_ok, logits, ctx)
+        for j in range(d):
+            fused[b, c + d + j] = ctx[j]
 
 
 @_jit
-def _actor(states, mask, convs, biases, gammas, betas, cols0, cols1, cols2, out_w, out_b):  # pragma: no cover
-    """The history CNN of every vehicle -> [V, C]: input features, three (im2col product, group norm, ReLU)
-    layers of dilations 1, 2, 4, then the output layer on [last frame, mean over frames]."""
+def _actor(states, mask, convs, gammas, betas, cols0, cols1, cols2, out_w, out_b):  # pragma: no cover - compiled
+    """The history CNN of every vehicle -> [V, C]: input features, three (im2col product with the bias as a last
+    row of the weights, group norm, ReLU) layers of dilations 1, 2, 4, then the output layer on [last frame, mean
+    over frames]."""
     v, h = mask.shape
     _input_cols(states, mask, np.float32(1.0 / POS_SCALE_M), np.float32(1.0 / SPEED_SCALE_MPS), cols0)
     y = np.dot(cols0.reshape((v * h, cols0.shape[2])), convs[0]).reshape((v, h, convs[0].shape[1]))
-    _norm_relu_cols(y, biases[0], gammas[0], betas[0], 2, cols1)
+    _norm_relu_cols(y, gammas[0], betas[0], 2, cols1)
     y = np.dot(cols1.reshape((v * h, cols1.shape[2])), convs[1]).reshape((v, h, convs[1].shape[1]))
-    _norm_relu_cols(y, biases[1], gammas[1], betas[1], 4, cols2)
+    _norm_relu_cols(y, gammas[1], betas[1], 4, cols2)
     y = np.dot(cols2.reshape((v * h, cols2.shape[2])), convs[2]).reshape((v, h, convs[2].shape[1]))
     pooled = np.empty((v, 2 * y.shape[2]), np.float32)
-    _norm_relu_pool(y, biases[2], gammas[2], betas[2], pooled)
+    _norm_relu_pool(y, gammas[2], betas[2], pooled)
     return np.dot(pooled, out_w) + out_b
 
 
@@ -344,27 +338,35 @@ def _encode(
 ):  # pragma: no cover - compiled
     """The whole encoder (see :meth:`CpuTAE.encode`); ``cnn`` holds the history CNN's arrays, ``mats`` /
     ``vecs`` the dense layers' weights and biases in the order of :attr:`CpuTAE.mats`."""
-    convs, biases, gammas, betas, cols0, cols1, cols2, out_w, out_b = cnn
-    actor = _actor(states, mask, convs, biases, gammas, betas, cols0, cols1, cols2, out_w, out_b)
+    convs, gammas, betas, cols0, cols1, cols2, out_w, out_b = cnn
+    actor = _actor(states, mask, convs, gammas, betas, cols0, cols1, cols2, out_w, out_b)
     proj = np.dot(actor, mats[0]) + vecs[0]
+    d = proj.shape[1] // 4
+    q_nbr = np.ascontiguousarray(proj[:, :d])
+    k_nbr = np.ascontiguousarray(proj[:, d : 2 * d])
+    v_nbr = np.ascontiguousarray(proj[:, 2 * d : 3 * d])
+    q_map = np.ascontiguousarray(proj[:, 3 * d :])
     b = targets.shape[0]
     c = actor.shape[1]
     fused = np.empty((b, 3 * c + 3), np.float32)
     lead = np.empty((b, 5), np.float32)
     present = mask[:, mask.shape[1] - 1].copy()
     _context(
-        states, present, sizes, targets, actor, proj, lane_xy, lane_k, lane_v, lane_idx, lane_ok, att,
-        max_neighbours, radius_m, fused, lead,
+        states, present, sizes, targets, actor, q_map, q_nbr, k_nbr, v_nbr, lane_xy, lane_k, lane_v, lane_idx,
+        lane_ok, att, max_neighbours, radius_m, fused, lead,
     )  # fmt: skip
     g = _linear_relu(fused, mats[1], vecs[1])
     # the context x = g W + b only enters linear maps: the encoder trunk's first layer and the decoder's context
-    # projection are applied to g with the products folded (columns [hidden | decoder context])
+    # projection, which are applied to g with the products folded (columns [trunk | decoder context])
     xt = np.dot(g, mats[2]) + vecs[2]
     width = mats[3].shape[0]
     hidden = np.maximum(xt[:, :width], np.float32(0.0))
     hidden = _linear_relu(hidden, mats[3], vecs[3])
-    heads = np.dot(hidden, mats[4]) + vecs[4]  # [B, 3 + 1 + G + decoder hidden (z_gauss's decoder term)]
-    g_dim = heads.shape[1] - 4 - (xt.shape[1] - width)
+    heads = np.dot(hidden, mats[4]) + vecs[4]  # [B, 3 + 1 + G]: intention logits, score, z_gauss
+    # the decoder's first layer on z_gauss and the context (its z_int term is added in _decode)
+    dec_base = np.dot(np.ascontiguousarray(heads[:, 4:]), mats[5]) + vecs[5]
+    if xt.shape[1] > width:
+        dec_base += np.dot(np.ascontiguousarray(xt[:, width:]), mats[6])
     z_int = np.empty((b, 3), np.float32)
     u = np.empty(b, np.float32)
     for i in range(b):
@@ -380,8 +382,7 @@ def _encode(
         if lead[i, 2] > 0:
             headway = min(max(lead[i, 0] / max(lead[i, 3], np.float32(0.5)), np.float32(0.3)), np.float32(20.0))
             u[i] += (np.log(headway) - np.float32(mu)) / np.float32(sigma)
-    dec_base = heads[:, 4 + g_dim :] + xt[:, width:]
-    return lead, heads[:, :3].copy(), z_int, u, heads[:, 4 : 4 + g_dim].copy(), dec_base
+    return lead, heads[:, :3].copy(), z_int, u, heads[:, 4:].copy(), dec_base
 
 
 @_jit
@@ -524,16 +525,18 @@ class CpuTAE:
             3
         ] * 3:
             raise ValueError("CpuTAE supports the history CNN of generators.tae.ActorNet (kernel 3, dilations 1, 2, 4)")
-        self._convs = tuple(
-            np.ascontiguousarray(_np(cv.weight).transpose(2, 1, 0).reshape(-1, cv.weight.shape[0]))  # [(tap, in), out]
-            for cv in act.convs
-        )
-        self._conv_vecs = tuple(
-            tuple(_np(p) for p in ps)
-            for ps in zip(
-                *[(cv.bias, nm.weight, nm.bias) for cv, nm in zip(act.convs, act.norms, strict=True)], strict=True
+        # im2col weights [(tap, in) + 1 + pad, out]: rows tap by tap, the bias (the buffers' column 3 * in is ones),
+        # then zero rows up to a multiple of 8 (aligned rows for BLAS)
+        convs = []
+        for cv in act.convs:
+            rows = np.concatenate(
+                [_np(cv.weight).transpose(2, 1, 0).reshape(-1, cv.weight.shape[0]), _np(cv.bias)[None]]
             )
-        )
+            pad = -len(rows) % 8
+            convs.append(np.ascontiguousarray(np.concatenate([rows, np.zeros((pad, rows.shape[1]), np.float32)])))
+        self._convs = tuple(convs)
+        self._in_channels = tuple(int(cv.weight.shape[1]) for cv in act.convs)
+        self._conv_vecs = (tuple(_np(nm.weight) for nm in act.norms), tuple(_np(nm.bias) for nm in act.norms))
         self._actor_out = (_np(act.out.weight).T.copy(), _np(act.out.bias))
         am, aa = f.actor_map, f.actor_actor
         c = cfg.actor_channels
@@ -551,8 +554,8 @@ class CpuTAE:
                     _np(am.v.weight[:, lane_dim:]).T,  # 2-3
                     _np(am.null[0]),  # 4
                     _np(aa.k.weight[:, c:]).T,  # 5-6
-                    _np(aa.null[0]),  # 7
-                    _np(aa.v.weight[:, c:]).T,  # 8-9
+                    _np(aa.v.weight[:, c:]).T,  # 7-8
+                    _np(aa.null[0]),  # 9
                 ]
             )
         )
@@ -575,29 +578,41 @@ class CpuTAE:
         w1 = _np(dec[0].weight).T  # rows: z_int (3), z_gauss (G), context (C)
         g = cfg.gauss_dim
         f2w, f2b = _np(f2.weight).T, _np(f2.bias)
-        x_w = [_fold(f2w, _np(t1.weight).T)]
-        x_b = [_fold(f2b[None], _np(t1.weight).T)[0] + _np(t1.bias)]
-        if model.dec_context is not None:
-            wc, bc, w_ctx = _np(model.dec_context.weight).T, _np(model.dec_context.bias), w1[3 + g :]
-            x_w.append(_fold(f2w, wc, w_ctx))
-            x_b.append(_fold((f2b @ wc + bc)[None], w_ctx)[0])
-        else:
-            x_w.append(np.zeros((f2w.shape[0], w1.shape[1]), np.float32))
-            x_b.append(np.zeros(w1.shape[1], np.float32))
-        # 4: the heads (intention 3, aggressiveness 1, gaussian G) and z_gauss's term in the decoder's first layer
+        t1w = _np(t1.weight).T
+        x_w, x_b = [_fold(f2w, t1w)], [_fold(f2b[None], t1w)[0] + _np(t1.bias)]
+        w_ctx = np.zeros((0, w1.shape[1]), np.float32)
+        if model.dec_context is not None:  # 2: the context projection, 6: its rows of the decoder's first layer
+            wc, bc = _np(model.dec_context.weight).T, _np(model.dec_context.bias)
+            x_w.append(_fold(f2w, wc))
+            x_b.append(_fold(f2b[None], wc)[0] + bc)
+            w_ctx = w1[3 + g :]
         heads = (model.enc_int, model.enc_agg, model.enc_gauss)
-        hw = np.concatenate([_np(h.weight).T for h in heads], 1)
-        hb = np.concatenate([_np(h.bias) for h in heads])
-        w_gauss = w1[3 : 3 + g]
-        heads_w = np.concatenate([hw, _fold(hw[:, 4:], w_gauss)], axis=1)
-        heads_b = np.concatenate([hb, _fold(hb[None, 4:], w_gauss)[0] + _np(dec[0].bias)])
-        #: the dense layers' weights and biases: projections, fusion, folded context, trunk, heads
+        #: the dense layers' weights and biases: 0 projections, 1 fusion, 2 folded trunk and context, 3 trunk,
+        #: 4 heads (intention 3, aggressiveness 1, gaussian G), 5 z_gauss's rows of the decoder's first layer (with
+        #: its bias), 6 the context's rows (no bias)
         self.mats = tuple(
             np.ascontiguousarray(m)
-            for m in (proj_w, _np(f1.weight).T, np.concatenate(x_w, 1), _np(t2.weight).T, heads_w)
+            for m in (
+                proj_w,
+                _np(f1.weight).T,
+                np.concatenate(x_w, 1),
+                _np(t2.weight).T,
+                np.concatenate([_np(h.weight).T for h in heads], 1),
+                w1[3 : 3 + g],
+                w_ctx,
+            )
         )
         self.vecs = tuple(
-            np.ascontiguousarray(v) for v in (proj_b, _np(f1.bias), np.concatenate(x_b), _np(t2.bias), heads_b)
+            np.ascontiguousarray(v)
+            for v in (
+                proj_b,
+                _np(f1.bias),
+                np.concatenate(x_b),
+                _np(t2.bias),
+                np.concatenate([_np(h.bias) for h in heads]),
+                _np(dec[0].bias),
+                np.zeros(w1.shape[1], np.float32),
+            )
         )
         self._dec = (
             np.ascontiguousarray(w1[:3]),
@@ -611,13 +626,16 @@ class CpuTAE:
         self._buffers: dict[tuple[int, int], tuple[np.ndarray, ...]] = {}
 
     def _cnn(self, v: int, h: int) -> tuple:
-        """The history CNN's arrays with im2col buffers [V, H, 3 * C_in] for V histories of H frames (reused
-        across calls of one shape)."""
+        """The history CNN's arrays with im2col buffers [V, H, 3 * C_in + 1] for V histories of H frames: zeros
+        (the padding, never written) with a last column of ones (the bias); reused across calls of one shape."""
         key = (v, h)
         if key not in self._buffers:
             if len(self._buffers) >= 16:
                 self._buffers.pop(next(iter(self._buffers)))
-            self._buffers[key] = tuple(np.zeros((v, h, w.shape[0]), dtype=np.float32) for w in self._convs)
+            bufs = tuple(np.zeros((v, h, w.shape[0]), dtype=np.float32) for w in self._convs)
+            for buf, cv in zip(bufs, self._in_channels, strict=True):
+                buf[..., 3 * cv] = 1.0
+            self._buffers[key] = bufs
         return (self._convs, *self._conv_vecs, *self._buffers[key], *self._actor_out)
 
     def actor_features(self, states: np.ndarray, mask: np.ndarray) -> np.ndarray:

@@ -129,6 +129,7 @@ class TAEPolicy:
         self.mu = float(model.cfg.agg_mu)
         self.sigma = float(model.cfg.agg_sigma)
         self.intention_prior = np.asarray(model.cfg.intention_prior, dtype=float)
+        self._sqrt_prior = np.sqrt(self.intention_prior)[None, :]
 
     def __deepcopy__(self, memo: dict) -> TAEPolicy:
         """The policy is a read-only asset of its road, shared by the envs on it: a deep copy of an env shares it
@@ -207,8 +208,9 @@ class TAEPolicy:
         TAE's intention head is trained with inverse-square-root class weights, which inflates the rare lane-change
         classes by ``1 / sqrt(prior)``; multiplying by ``sqrt(prior)`` and renormalizing undoes it.
         """
-        w = probs * np.sqrt(self.intention_prior)[None, :]
-        return w / w.sum(axis=1, keepdims=True)
+        w = probs * self._sqrt_prior
+        w /= w.sum(axis=1, keepdims=True)
+        return w
 
     def encode(self, states: np.ndarray, mask: np.ndarray, sizes: np.ndarray, targets: np.ndarray) -> dict:
         """Context features and latents of ``targets`` (the encoder half of :meth:`plan`).
