@@ -24,8 +24,9 @@ GROUP_NORM_EPS = 1e-5
 MIN_GAP_M, SUBSTEP_S = 7.0, 0.3
 
 #: Compiled with IEEE semantics for NaN and inf (the kernels use both) but free to reorder sums, so that loops
-#: over channels vectorize.
-_jit = numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
+#: over channels vectorize. The kernels hold the GIL: a model's scratch buffers are shared by its calls, so two
+#: threads must not run one model at once.
+_jit = numba.njit(cache=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
 
 
 def _np(t: torch.Tensor) -> np.ndarray:

@@ -11,6 +11,8 @@ network's BLAS products with compiled loops between them; ``"torchscript"`` and 
 
 from __future__ import annotations
 
+import logging
+import threading
 import warnings
 from pathlib import Path
 
@@ -31,6 +33,9 @@ TARGET_BUCKET, LANE_BUCKET, MAX_TRACES = 8, 512, 32
 BACKENDS = ("cpu", "torchscript", "eager")
 
 _MODELS: dict[str, tuple[TAE, dict]] = {}
+_LOG = logging.getLogger(__name__)
+#: Seconds a first replan may take (numba loading its cache) before the user is told the kernels are compiling.
+COMPILE_NOTICE_S = 3.0
 _BLAS_THREADS: list[int] = []
 
 
@@ -130,6 +135,28 @@ class TAEPolicy:
         self.sigma = float(model.cfg.agg_sigma)
         self.intention_prior = np.asarray(model.cfg.intention_prior, dtype=float)
         self._sqrt_prior = np.sqrt(self.intention_prior)[None, :]
+        if self.cpu is not None:
+            self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Run the CPU kernels once on a tiny scene, so that numba compiles them (first use after an install,
+        about half a minute) or loads them from its cache now; a notice goes to the log if that takes a while."""
+        timer = threading.Timer(
+            COMPILE_NOTICE_S,
+            _LOG.warning,
+            ("compiling TAE's CPU inference kernels (first use after install; numba caches them for later runs)",),
+        )
+        timer.daemon = True
+        timer.start()
+        try:
+            states = np.zeros((3, 20, 5))
+            states[:, :, 0] = self.lane_x[0] + np.arange(3)[:, None] * 10.0 + np.arange(20)[None, :]
+            states[:, :, 1] = self.lane_y[0]
+            states[:, :, 2] = 10.0
+            ctx = self.encode(states, np.ones((3, 20), dtype=bool), np.tile([4.7, 2.0], (3, 1)), np.array([1, 2]))
+            self.decode(ctx, np.full(2, np.nan), np.full(2, -1))
+        finally:
+            timer.cancel()
 
     def __deepcopy__(self, memo: dict) -> TAEPolicy:
         """The policy is a read-only asset of its road, shared by the envs on it: a deep copy of an env shares it
