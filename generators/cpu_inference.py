@@ -498,6 +498,30 @@ def lane_windows(lane_x, lane_y, pos, lo, hi, radius_m, max_nodes):  # pragma: n
     return idx, ok, overflow
 
 
+@_jit
+def crop_and_windows(lane_x, lane_y, states, targets, crop_m, radius_m, max_nodes):  # pragma: no cover - compiled
+    """The lane crop [lo, hi) of x-sorted nodes ``lane_x``, ``lane_y`` [L] within ``crop_m`` beyond the targets'
+    x range (at least one node), the targets' present positions ``pos`` [B, 2] (m) from ``states`` [V, H, >= 2],
+    and :func:`lane_windows` in that crop -> (lo, hi, pos, idx, ok, overflow)."""
+    b_count = targets.shape[0]
+    h = states.shape[1]
+    pos = np.empty((b_count, 2))
+    x_min = np.inf
+    x_max = -np.inf
+    for b in range(b_count):
+        pos[b, 0] = states[targets[b], h - 1, 0]
+        pos[b, 1] = states[targets[b], h - 1, 1]
+        x_min = min(x_min, pos[b, 0])
+        x_max = max(x_max, pos[b, 0])
+    lo = np.searchsorted(lane_x, x_min - crop_m, side="left")
+    hi = np.searchsorted(lane_x, x_max + crop_m, side="right")
+    if hi <= lo:  # no lane node near the targets: a one-node crop whose node is out of reach
+        lo = min(lo, lane_x.shape[0] - 1)
+        hi = lo + 1
+    idx, ok, overflow = lane_windows(lane_x, lane_y, pos, lo, hi, radius_m, max_nodes)
+    return lo, hi, pos, idx, ok, overflow
+
+
 # --- the model ------------------------------------------------------------------------------------------------
 def _fold(*mats: np.ndarray) -> np.ndarray:
     """The product of weight matrices, computed in float64 and stored as float32."""

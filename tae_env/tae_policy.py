@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from generators.cpu_inference import CpuTAE, lane_windows
+from generators.cpu_inference import CpuTAE, crop_and_windows
 from generators.lane_graph import from_highway_network
 from generators.tae import TAE, encode_lane_graph, scene_context
 
@@ -253,15 +253,10 @@ class TAEPolicy:
             :meth:`calibrated_intentions`) as numpy arrays.
         """
         targets = np.asarray(targets)
-        tx = states[targets, -1, 0]
-        lo = int(np.searchsorted(self.lane_x, tx.min() - LANE_CROP_M, side="left"))
-        hi = int(np.searchsorted(self.lane_x, tx.max() + LANE_CROP_M, side="right"))
         if self.cpu is not None:
-            if hi <= lo:  # no lane node near the targets: a one-node crop whose node is out of reach
-                lo = min(lo, len(self.lane_x) - 1)
-                hi = lo + 1
-            pos = np.ascontiguousarray(states[targets, -1, :2])
-            idx, ok, overflow = lane_windows(self.lane_x, self.lane_y, pos, lo, hi, LANE_RADIUS_M, MAX_LANE_NODES)
+            lo, hi, pos, idx, ok, overflow = crop_and_windows(
+                self.lane_x, self.lane_y, states, targets, LANE_CROP_M, LANE_RADIUS_M, MAX_LANE_NODES
+            )
             if overflow:
                 idx, ok = self._nearest_lanes(pos, lo, hi)
             lane_kv = (self.cpu_lane_kv[0][lo:hi], self.cpu_lane_kv[1][lo:hi])
@@ -269,12 +264,15 @@ class TAEPolicy:
             probs = enc["z_int"].astype(np.float64)
             return {
                 "cpu": enc,
-                "origin": pos.copy(),
+                "origin": pos,
                 "targets": targets.copy(),
                 "u": enc["u"].astype(np.float64),
                 "intention_probs": probs,
                 "window_intention_probs": self.calibrated_intentions(probs),
             }
+        tx = states[targets, -1, 0]
+        lo = int(np.searchsorted(self.lane_x, tx.min() - LANE_CROP_M, side="left"))
+        hi = int(np.searchsorted(self.lane_x, tx.max() + LANE_CROP_M, side="right"))
         with torch.inference_mode():
             return self._encode_torch(states, mask, sizes, targets, lo, hi)
 
