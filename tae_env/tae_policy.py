@@ -381,27 +381,26 @@ class TAEPolicy:
         rel, vd = self.model.decode_with_speed(latents, ctx["x"], ctx["lead"], given, terms=terms)
         plan = rel.numpy().astype(np.float64) + ctx["origin"][:, None, :]
         finite = np.isfinite(plan).all(axis=(1, 2)) & np.isfinite(ctx["u"])
-        return {
-            "plan": plan,
-            "u": ctx["u"],
-            "intention_probs": ctx["intention_probs"],
-            "window_intention_probs": ctx["window_intention_probs"],
-            "finite": finite,
-            "v_desired": vd.numpy().astype(np.float64),
-        }
+        return self._decoded(ctx, plan, finite, vd.numpy())
 
     def _decode_cpu(
         self, ctx: dict, u_fixed: np.ndarray, intention: np.ndarray, v_desired: np.ndarray | None
     ) -> dict[str, np.ndarray]:
         """:meth:`decode` of a context made by the ``"cpu"`` backend."""
         plan, vd, finite = self.cpu.decode(ctx["cpu"], u_fixed, intention, v_desired, origin=ctx["origin"])
+        return self._decoded(ctx, plan, finite, vd)
+
+    @staticmethod
+    def _decoded(ctx: dict, plan: np.ndarray, finite: np.ndarray, v_desired: np.ndarray) -> dict[str, np.ndarray]:
+        """:meth:`decode`'s result: the plans [B, 30, 2] (m), their finiteness [B] and the desired speeds [B]
+        (m/s) with the context's encoded score and intention probabilities."""
         return {
             "plan": plan,
             "u": ctx["u"],
             "intention_probs": ctx["intention_probs"],
             "window_intention_probs": ctx["window_intention_probs"],
             "finite": finite,
-            "v_desired": vd.astype(np.float64),
+            "v_desired": v_desired.astype(np.float64),
         }
 
     def plan(
