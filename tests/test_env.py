@@ -412,3 +412,29 @@ def test_emergency_braking_waits_for_the_reaction_time(reaction):
         if first is None and base.metrics.fallbacks["emergency_braking"] > before:
             first = frame
     assert first == round(reaction / 0.1)
+
+
+def test_crowded_lane_windows_fall_back_to_the_nearest_nodes(monkeypatch):
+    """When a target's x window holds more lane nodes than the model takes, the cpu backend picks the nearest ones
+    by distance; on an uncrowded road that is the same set, so the plans do not change."""
+    from tae_env import tae_policy
+
+    env = make("TAE-Stress-v0", vehicles_count=20)
+    env.reset(seed=1)
+    env.step(1)
+    s, policy = env.state, env.policy
+    states, mask = env.history.ordered()
+    rows = np.flatnonzero(s.kind == TAE)
+    sizes = np.stack([s.length, s.width], 1)
+    n = len(rows)
+    normal = policy.plan(states, mask, sizes, rows, np.full(n, np.nan), np.full(n, -1))
+    crop = tae_policy.crop_and_windows
+
+    def crowded(*args):
+        *out, _ = crop(*args)
+        return (*out, True)
+
+    monkeypatch.setattr(tae_policy, "crop_and_windows", crowded)
+    fallback = policy.plan(states, mask, sizes, rows, np.full(n, np.nan), np.full(n, -1))
+    np.testing.assert_allclose(fallback["plan"], normal["plan"], atol=1e-4)
+    np.testing.assert_allclose(fallback["u"], normal["u"], atol=1e-6)
