@@ -1070,7 +1070,9 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
     the final step's info ``episode_metrics`` (see :mod:`tae_env.metrics` for the rules).
 
     ## Version History
-    * v0: initial version (bundled TAE ``generators/data/tae_default.safetensors``).
+    * v0: initial version (bundled TAE ``generators/data/tae_default.safetensors``). TAE's inference moved to the
+      ``cpu`` backend by default within v0: the same plans to float32 rounding, and the same outcome in every
+      episode of the benchmark sweeps (``inference_backend="torchscript"`` runs the torch module as before).
     """
 
     SCENARIO = "highway"
@@ -1090,7 +1092,7 @@ class TAEStressMergeEnv(_TAEStress, MergeEnv):
     duration is 20 s; vehicles leaving the end of the road are removed.
 
     ## Version History
-    * v0: initial version.
+    * v0: initial version; the ``cpu`` inference backend by default as for TAE-Stress-v0.
     """
 
     SCENARIO = "merge"
