@@ -36,12 +36,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", help="write the result here")
     args = parser.parse_args(argv)
-    import torch
-
     from tae_env.tae_policy import set_threads
 
     set_threads(1)
-    torch.set_num_threads(1)
     models = {
         "TAE-Stress-v0": _model("TAE-Stress-v0", {"vehicles_count": args.vehicles}, args.seed),
         "TAE-Stress-v0 (torchscript)": _model(

@@ -222,8 +222,8 @@ def _context(
         py[v] = states[v, h - 1, 1]
     for b in range(b_count):
         tv = targets[b]
-        tx = states[tv, h - 1, 0]
-        ty = states[tv, h - 1, 1]
+        tx = px[tv]
+        ty = py[tv]
         # the nearest present vehicles within the radius (insertion into a sorted list of at most K)
         count = 0
         for v in range(v_count):
@@ -550,17 +550,13 @@ class CpuTAE:
             3
         ] * 3:
             raise ValueError("CpuTAE supports the history CNN of generators.tae.ActorNet (kernel 3, dilations 1, 2, 4)")
-        # im2col weights [(tap, in) + 1 + pad, out]: rows tap by tap, the bias (the buffers' column 3 * in is ones),
-        # then zero rows up to a multiple of 8 (aligned rows for BLAS)
-        convs = []
-        for cv in act.convs:
-            rows = np.concatenate(
-                [_np(cv.weight).transpose(2, 1, 0).reshape(-1, cv.weight.shape[0]), _np(cv.bias)[None]]
+        # im2col weights [(tap, in) + 1, out]: rows tap by tap, then the bias (the buffers' last column is ones)
+        self._convs = tuple(
+            np.ascontiguousarray(
+                np.concatenate([_np(cv.weight).transpose(2, 1, 0).reshape(-1, cv.weight.shape[0]), _np(cv.bias)[None]])
             )
-            pad = -len(rows) % 8
-            convs.append(np.ascontiguousarray(np.concatenate([rows, np.zeros((pad, rows.shape[1]), np.float32)])))
-        self._convs = tuple(convs)
-        self._in_channels = tuple(int(cv.weight.shape[1]) for cv in act.convs)
+            for cv in act.convs
+        )
         self._conv_vecs = (tuple(_np(nm.weight) for nm in act.norms), tuple(_np(nm.bias) for nm in act.norms))
         self._actor_out = (_np(act.out.weight).T.copy(), _np(act.out.bias))
         am, aa = f.actor_map, f.actor_actor
@@ -658,8 +654,8 @@ class CpuTAE:
             if len(self._buffers) >= 16:
                 self._buffers.pop(next(iter(self._buffers)))
             bufs = tuple(np.zeros((v, h, w.shape[0]), dtype=np.float32) for w in self._convs)
-            for buf, cv in zip(bufs, self._in_channels, strict=True):
-                buf[..., 3 * cv] = 1.0
+            for buf in bufs:
+                buf[..., -1] = 1.0
             self._buffers[key] = bufs
         return (self._convs, *self._conv_vecs, *self._buffers[key], *self._actor_out)
 

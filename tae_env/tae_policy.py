@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from generators.cpu_inference import CpuTAE, crop_and_windows
+from generators.cpu_inference import CpuTAE, crop_and_windows, lane_windows
 from generators.lane_graph import from_highway_network
 from generators.tae import TAE, encode_lane_graph, scene_context
 
@@ -121,9 +121,7 @@ class TAEPolicy:
         self.lane_nodes = nodes[order].contiguous()
         self.lane_x = graph.nodes[order.numpy(), 0]
         self.lane_y = graph.nodes[order.numpy(), 1]
-        self._window = np.arange(MAX_LANE_NODES)
         self._one_hot = torch.eye(3)  # row k: intention k forced
-        self._eye = np.eye(3, dtype=np.float32)
         self.lane_feats = feats[order].contiguous()
         with torch.inference_mode():
             self.lane_kv = tuple(t.contiguous() for t in model.features.actor_map.project_keys(self.lane_feats))
@@ -203,26 +201,9 @@ class TAEPolicy:
             self._decoder_traces[b] = fn
         return fn(*args)
 
-    def _lane_windows(self, pos: np.ndarray, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray] | None:
-        """Each target's lane nodes within ``LANE_RADIUS_M`` as (indices into the crop [lo, hi), validity), both
-        [B, MAX_LANE_NODES], from an x window on the sorted nodes; None when a window holds more nodes than the
-        model takes (the caller then picks the nearest by distance)."""
-        xs = self.lane_x[lo:hi]
-        start = np.searchsorted(xs, pos[:, 0] - LANE_RADIUS_M, side="left")
-        stop = np.searchsorted(xs, pos[:, 0] + LANE_RADIUS_M, side="right")
-        if (stop - start).max(initial=0) > MAX_LANE_NODES:
-            return None
-        idx = start[:, None] + self._window[None, :]
-        inside = idx < stop[:, None]
-        idx = np.minimum(idx, max(hi - lo - 1, 0))
-        node = lo + idx
-        d = np.hypot(self.lane_x[node] - pos[:, :1], self.lane_y[node] - pos[:, 1:])
-        ok = inside & (d <= LANE_RADIUS_M)
-        return idx, ok
-
     def _nearest_lanes(self, pos: np.ndarray, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
-        """As :meth:`_lane_windows` for any crowding: the nearest ``MAX_LANE_NODES`` nodes of the crop within
-        ``LANE_RADIUS_M`` of each target (the torch path's ``cdist`` and ``topk``)."""
+        """Each target's lane nodes for any crowding, as (indices into the crop [lo, hi), validity): the nearest
+        ``MAX_LANE_NODES`` nodes of the crop within ``LANE_RADIUS_M`` (the torch path's ``cdist`` and ``topk``)."""
         d = np.hypot(self.lane_x[None, lo:hi] - pos[:, :1], self.lane_y[None, lo:hi] - pos[:, 1:])
         d[d > LANE_RADIUS_M] = np.inf
         m = min(MAX_LANE_NODES, hi - lo)
@@ -290,9 +271,9 @@ class TAEPolicy:
             hi = lo + size
         else:
             targets_in = targets
-        select = self._lane_windows(states[targets_in, -1, :2], lo, hi)
-        if select is not None:
-            select = (torch.as_tensor(select[0], dtype=torch.long), torch.as_tensor(select[1]))
+        pos = np.ascontiguousarray(states[targets_in, -1, :2], dtype=np.float64)
+        idx, ok, overflow = lane_windows(self.lane_x, self.lane_y, pos, lo, hi, LANE_RADIUS_M, MAX_LANE_NODES)
+        select = None if overflow else (torch.from_numpy(idx), torch.from_numpy(ok))
         args = (
             torch.as_tensor(states, dtype=torch.float32),
             torch.as_tensor(mask),
