@@ -9,7 +9,8 @@ relative to the lane direction; a vehicle is *changing lanes* when it changed la
 2. both are changing toward each other: ``side-swipe``; the one with the larger lateral speed toward the other is at
    fault;
 3. neither: ``rear-end`` if their lateral offset is under half their mean width (one is behind the other), the rear
-   vehicle at fault; otherwise ``side-swipe`` with the vehicle drifting faster toward the other at fault.
+   vehicle at fault; otherwise ``side-swipe`` with the vehicle drifting faster toward the other at fault (the rear
+   vehicle if neither drifts faster, as when both go straight).
 
 **Risky**: the minimum outline distance between the ego and any vehicle fell under ``risky_distance`` (0.5 m, the
 paper's definition). **TTC**: longitudinal, for vehicles whose lateral extents overlap the ego's.
@@ -51,9 +52,12 @@ def classify_collision(
         return ("cut-in" if x[changer] > x[other] else "side-swipe"), changer
     if changing_a and changing_b:
         return "side-swipe", (a if toward_a >= toward_b else b)
+    rear = a if x[a] < x[b] else b
     if abs(y[a] - y[b]) < 0.25 * (width[a] + width[b]):
-        return "rear-end", (a if x[a] < x[b] else b)
-    return "side-swipe", (a if toward_a >= toward_b else b)
+        return "rear-end", rear
+    if toward_a == toward_b:  # neither drifts toward the other (e.g. both straight): the rear one ran into it
+        return "side-swipe", rear
+    return "side-swipe", (a if toward_a > toward_b else b)
 
 
 class EpisodeMetrics:

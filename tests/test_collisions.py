@@ -54,6 +54,8 @@ def test_outline_distance_and_ttc_on_known_layouts():
         (2.0, 0.0, -1.0, (False, False), -1.0, ("side-swipe", 1)),  # b moves toward a, beside / behind
         (2.0, 0.0, 0.0, (False, True), 3.0, ("cut-in", 1)),  # b changed lane just before
         (2.0, 0.8, -0.2, (False, False), 0.5, ("side-swipe", 0)),  # a drifts toward b
+        (1.2, 0.0, 0.0, (False, False), -4.0, ("side-swipe", 1)),  # offset, neither drifts: b runs into a
+        (1.2, 0.0, 0.0, (False, False), 4.0, ("side-swipe", 0)),  # offset, neither drifts: a runs into b
         (2.0, 0.5, -1.0, (False, False), 0.5, ("side-swipe", 1)),  # both change lanes, b faster sideways
     ],
 )
