@@ -6,7 +6,11 @@ Metrics (all on the same windows):
 - behavior prediction: intention accuracy (and per-class recall), aggressiveness MSE (s^2) and MSE / label variance;
 - generation diversity (the paper's Table I): number of DPGMM clusters (scikit-learn's Dirichlet-process
   ``BayesianGaussianMixture``) whose weight exceeds 0.05 / 0.03 / 0.01, over the six generated trajectories per
-  window (PCA-reduced, standardized), and over the logged futures;
+  window (PCA-reduced, standardized), and over the logged futures. Both models generate alike: the encoded latent
+  for the first trajectory and the remaining (Gaussian) latent drawn from its prior for the other five; TAE also
+  edits its behavior latents (aggressive, conservative, left, right, forward), the vanilla AAE has none. TAE's
+  count over its prediction modes (encoded remaining latent for all six) is reported too
+  (``dpgmm_clusters_encoded_remaining``);
 - controllability: per window with a leader, Spearman correlation between the aggressiveness offset (prior-sigma
   units, higher = more aggressive) and the generated trajectory's gap to the (constant-velocity) leader at 3 s and
   its mean acceleration, averaged over windows; for forced intentions, the share of feasible windows (a lane exists
@@ -48,9 +52,23 @@ def displacement_errors(pred: torch.Tensor, truth: torch.Tensor) -> dict[str, fl
     return {"ade_m": float(err.mean()), "fde_m": float(err[:, -1].mean())}
 
 
+def generation_latents(model: TAE, z: dict[str, torch.Tensor], generator: torch.Generator) -> dict:
+    """Six latent sets per agent [B, 6, ...] for generation: TAE's six behaviors with the remaining latent of the
+    most likely one encoded and of the five edited ones drawn from its standard-Gaussian prior, as the vanilla AAE
+    generates (encoded latent and five prior samples, :func:`candidate_latents`)."""
+    if model.vanilla:
+        return candidate_latents(model, z, generator)
+    lat = candidate_latents(model, z)
+    g = z["z_gauss"]
+    samples = torch.randn(g.shape[0], 5, g.shape[1], generator=generator)
+    return {**lat, "z_gauss": torch.cat([g.unsqueeze(1), samples], dim=1)}
+
+
 @torch.no_grad()
 def run_model(model: TAE, data: dict[str, torch.Tensor], batch_size: int = 1024, seed: int = 0) -> dict:
-    """Encodings, most-likely and six-mode trajectories of every window (tensors concatenated over batches)."""
+    """Encodings, most-likely and six-mode trajectories of every window (tensors concatenated over batches):
+    ``cands`` [N, 6, F, 2] decode the encoded remaining latent (prediction), ``generated`` the
+    :func:`generation_latents` (generation diversity)."""
     model.eval()
     gen = torch.Generator().manual_seed(seed)
     parts: dict[str, list] = {}
@@ -60,8 +78,9 @@ def run_model(model: TAE, data: dict[str, torch.Tensor], batch_size: int = 1024,
         out = model(model_inputs(b))
         lat = candidate_latents(model, out, gen)
         cands = decode_latent_sets(model, out, lat)
-        rec = {"cands": cands, "most_likely": cands[:, 0]}
+        rec = {"cands": cands, "most_likely": cands[:, 0], "generated": cands}
         if not model.vanilla:
+            rec["generated"] = decode_latent_sets(model, out, generation_latents(model, out, gen))
             rec.update(int_logits=out["int_logits"], tau=out["tau"][:, 0], u=out["u"][:, 0])
             rec["has_leader"] = out["lead"]["has"]
         for k, v in rec.items():
@@ -185,8 +204,14 @@ def evaluate(
     seed: int = 0,
     max_windows: int | None = None,
     diversity_windows: int = 1000,
+    dpgmm_repeats: int = 1,
 ) -> dict:
-    """All metrics for each named model and the constant-velocity baseline on windows ``arrays``."""
+    """All metrics for each named model and the constant-velocity baseline on windows ``arrays``.
+
+    With ``dpgmm_repeats`` > 1, each model's generated trajectories are also clustered with DPGMM seeds ``seed`` ...
+    ``seed + dpgmm_repeats - 1`` (``dpgmm_clusters_per_seed``; ``dpgmm_clusters`` is the first)."""
+    if dpgmm_repeats < 1:
+        raise ValueError(f"dpgmm_repeats must be >= 1, got {dpgmm_repeats}")
     if max_windows:
         arrays = {k: v[:max_windows] for k, v in arrays.items()}
     data = _to_tensors(arrays)
@@ -198,9 +223,14 @@ def evaluate(
     for name, model in models.items():
         res = run_model(model, data, seed=seed)
         entry = {**displacement_errors(res["most_likely"], truth), **displacement_errors(res["cands"], truth)}
-        gen = res["cands"][:diversity_windows].reshape(-1, *truth.shape[1:]).numpy()
+        gen = res["generated"][:diversity_windows].reshape(-1, *truth.shape[1:]).numpy()
         entry["dpgmm_clusters"] = dpgmm_cluster_counts(gen, seed)
+        if dpgmm_repeats > 1:
+            rest = [dpgmm_cluster_counts(gen, seed + r) for r in range(1, dpgmm_repeats)]
+            entry["dpgmm_clusters_per_seed"] = [entry["dpgmm_clusters"], *rest]
         if not model.vanilla:
+            modes = res["cands"][:diversity_windows].reshape(-1, *truth.shape[1:]).numpy()
+            entry["dpgmm_clusters_encoded_remaining"] = dpgmm_cluster_counts(modes, seed)
             entry.update(behavior_metrics(res, data))
             entry["controllability"] = controllability(model, data)
         result[name] = entry
@@ -252,6 +282,11 @@ def markdown_table(result: dict) -> str:
             f"| {name} | {fmt('ade_m')} | {fmt('fde_m')} | {fmt('min_ade_m')} | {fmt('min_fde_m')} | "
             f"{fmt('intention_accuracy')} | {fmt('aggressiveness_mse_over_var')} | {dp} |"
         )
+    for name in names:
+        modes = result[name].get("dpgmm_clusters_encoded_remaining")
+        if modes:
+            counts = "/".join(str(modes[f"{t:.2f}"]) for t in DPGMM_THRESHOLDS)
+            rows.append(f"| {name}, six prediction modes (encoded remaining latent) | | | | | | | {counts} |")
     logged = result.get("logged_dpgmm_clusters")
     if logged:
         rows.append(

@@ -140,7 +140,7 @@ def _cmd_eval_generator(args: argparse.Namespace) -> int:
         "checkpoint": ckpt,
         "data": args.data,
         "split": args.split,
-        **evaluate(models, arrays, seed=args.seed, max_windows=args.max_windows),
+        **evaluate(models, arrays, seed=args.seed, max_windows=args.max_windows, dpgmm_repeats=args.dpgmm_repeats),
     }
     if args.ngsim_pairs:
         with tempfile.TemporaryDirectory() as tmp:
@@ -354,6 +354,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--ngsim-pairs", help="folder of NGSIM car-following pairs (with test/) for the real-data check")
     ev.add_argument("--max-windows", type=int, default=None, help="evaluate only the first N windows")
     ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument(
+        "--dpgmm-repeats",
+        type=int,
+        default=1,
+        help="also fit each model's DPGMM with this many seeds (seed, seed + 1, ...) to show the spread (default 1)",
+    )
     ev.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1), help="torch CPU threads")
     ev.add_argument("--json", help="write the results here")
     ev.set_defaults(func=_cmd_eval_generator)
