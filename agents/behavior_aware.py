@@ -32,7 +32,17 @@ from typing import Any
 import numpy as np
 from highway_env.vehicle.behavior import IDMVehicle
 
-from agents.policies import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, META_ACTIONS, SLOWER, EgoPolicy, _unwrapped
+from agents.policies import (
+    FASTER,
+    IDLE,
+    LANE_LEFT,
+    LANE_RIGHT,
+    META_ACTIONS,
+    SLOWER,
+    EgoPolicy,
+    _unwrapped,
+    replace_ego,
+)
 
 
 class PlannedVehicle(IDMVehicle):
@@ -116,13 +126,7 @@ class BehaviorAwarePolicy(EgoPolicy):
         speeds = getattr(getattr(base, "action_type", None), "target_speeds", None)
         planned = PlannedVehicle.create_from(ego, target_speeds=speeds)
         planned.color = getattr(ego, "color", None)
-        road = base.road
-        road.vehicles[road.vehicles.index(ego)] = planned
-        base.controlled_vehicles[base.controlled_vehicles.index(ego)] = planned
-        for owner in (getattr(base, "action_type", None), getattr(base, "observation_type", None)):
-            for attr in ("controlled_vehicle", "observer_vehicle"):
-                if owner is not None and getattr(owner, attr, None) is ego:
-                    setattr(owner, attr, planned)
+        replace_ego(base, planned)
 
     def act(self, obs: np.ndarray, env) -> Any:
         base = _unwrapped(env)

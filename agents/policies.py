@@ -46,6 +46,18 @@ def _unwrapped(env):
     return getattr(env, "unwrapped", env)
 
 
+def replace_ego(base, vehicle) -> None:
+    """Put ``vehicle`` in the place of ``base``'s ego (road, controlled vehicles, action and observation types)."""
+    ego = base.vehicle
+    road = base.road
+    road.vehicles[road.vehicles.index(ego)] = vehicle
+    base.controlled_vehicles[base.controlled_vehicles.index(ego)] = vehicle
+    for owner in (getattr(base, "action_type", None), getattr(base, "observation_type", None)):
+        for attr in ("controlled_vehicle", "observer_vehicle"):
+            if owner is not None and getattr(owner, attr, None) is ego:
+                setattr(owner, attr, vehicle)
+
+
 class IDMMobilPolicy(EgoPolicy):
     """highway-env's IDM (longitudinal) + MOBIL (lane changes) model as the ego."""
 
@@ -61,13 +73,7 @@ class IDMMobilPolicy(EgoPolicy):
             return
         idm = IDMVehicle.create_from(ego)
         idm.color = VehicleGraphics.EGO_COLOR
-        road = base.road
-        road.vehicles[road.vehicles.index(ego)] = idm
-        base.controlled_vehicles[base.controlled_vehicles.index(ego)] = idm
-        for owner in (getattr(base, "action_type", None), getattr(base, "observation_type", None)):
-            for attr in ("controlled_vehicle", "observer_vehicle"):
-                if owner is not None and getattr(owner, attr, None) is ego:
-                    setattr(owner, attr, idm)
+        replace_ego(base, idm)
 
     def act(self, obs: np.ndarray, env) -> Any:
         return _idle_like(env)
