@@ -137,6 +137,7 @@ def _cmd_eval_generator(args: argparse.Namespace) -> int:
             models[name] = load_checkpoint(path)[0]
     arrays = ds.load_split(args.data, args.split)
     result = {
+        "command": "tae-stress " + " ".join(sys.argv[1:]),
         "checkpoint": ckpt,
         "data": args.data,
         "split": args.split,
