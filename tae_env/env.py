@@ -1073,6 +1073,8 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
     * v0: initial version (bundled TAE ``generators/data/tae_default.safetensors``). TAE's inference moved to the
       ``cpu`` backend by default within v0: the same plans to float32 rounding, and the same outcome in every
       episode of the benchmark sweeps (``inference_backend="torchscript"`` runs the torch module as before).
+      Collision fault within v0: an offset collision in which neither vehicle drifts toward the other now blames
+      the rear vehicle (before: the first of the pair's rows).
     """
 
     SCENARIO = "highway"
@@ -1092,7 +1094,8 @@ class TAEStressMergeEnv(_TAEStress, MergeEnv):
     duration is 20 s; vehicles leaving the end of the road are removed.
 
     ## Version History
-    * v0: initial version; the ``cpu`` inference backend by default as for TAE-Stress-v0.
+    * v0: initial version; the ``cpu`` inference backend by default and the rear vehicle's fault in offset
+      collisions without drift, as for TAE-Stress-v0.
     """
 
     SCENARIO = "merge"
