@@ -137,7 +137,7 @@ class BehaviorAwarePolicy(EgoPolicy):
 
     def assess(self, env) -> dict:
         """Each available meta-action's predicted future: ``actions`` (indices), ``paths`` [A, T, 2] ego positions
-        (m), ``margin`` [A] smallest outline gap (m), ``unsafe_after`` [A] time (s) until the gap first falls under
+        (m), ``margin`` [A] smallest predicted gap (m, see :meth:`_gaps`), ``unsafe_after`` [A] time (s) until the gap first falls under
         ``SAFE_MARGIN_M`` (the horizon if never), ``progress`` [A] (m along x) and ``braking`` [A] hardest braking
         (m/s^2)."""
         base = _unwrapped(env)
@@ -175,7 +175,7 @@ class BehaviorAwarePolicy(EgoPolicy):
         keep = [i for i, a in enumerate(actions) if a in (IDLE, FASTER, SLOWER)]
         change = [i for i, a in enumerate(actions) if a in (LANE_LEFT, LANE_RIGHT)]
         best_keep = None
-        for i in keep:  # order of META_ACTIONS: IDLE, FASTER, SLOWER
+        for i in keep:  # candidates come as IDLE, FASTER, SLOWER
             if not safe[i]:
                 continue
             if best_keep is None:
