@@ -137,9 +137,9 @@ class BehaviorAwarePolicy(EgoPolicy):
 
     def assess(self, env) -> dict:
         """Each available meta-action's predicted future: ``actions`` (indices), ``paths`` [A, T, 2] ego positions
-        (m), ``margin`` [A] smallest predicted gap (m, see :meth:`_gaps`), ``unsafe_after`` [A] time (s) until the gap first falls under
-        ``SAFE_MARGIN_M`` (the horizon if never), ``progress`` [A] (m along x) and ``braking`` [A] hardest braking
-        (m/s^2)."""
+        (m), ``margin`` [A] smallest predicted gap (m, see :meth:`_gaps`), ``unsafe_after`` [A] time (s) until the
+        gap first falls under ``SAFE_MARGIN_M`` (the horizon if never), ``progress`` [A] (m along x) and
+        ``braking`` [A] hardest braking (m/s^2)."""
         base = _unwrapped(env)
         if not isinstance(base.vehicle, PlannedVehicle):
             self.reset(env)
