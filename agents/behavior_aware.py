@@ -81,13 +81,19 @@ class PlannedVehicle(IDMVehicle):
                 self.speed_index = int(np.clip(self.speed_index + step, 0, len(self.target_speeds) - 1))
                 self.target_speed = float(self.target_speeds[self.speed_index])
             elif action in ("LANE_LEFT", "LANE_RIGHT"):
-                start, end, lane_id = self.target_lane_index
-                lanes = len(self.road.network.graph[start][end])
-                lane_id = int(np.clip(lane_id + (1 if action == "LANE_RIGHT" else -1), 0, lanes - 1))
-                target = (start, end, lane_id)
-                if self.road.network.get_lane(target).is_reachable_from(self.position):
-                    self.target_lane_index = target
+                self.target_lane_index = self.lane_after(action)
         super().act()
+
+    def lane_after(self, action: str) -> tuple:
+        """The target lane index after meta-action ``action`` (the neighbouring lane for ``"LANE_LEFT"`` /
+        ``"LANE_RIGHT"`` if it exists and is reachable, else the present target)."""
+        if action not in ("LANE_LEFT", "LANE_RIGHT"):
+            return self.target_lane_index
+        start, end, lane_id = self.target_lane_index
+        lanes = len(self.road.network.graph[start][end])
+        lane_id = int(np.clip(lane_id + (1 if action == "LANE_RIGHT" else -1), 0, lanes - 1))
+        target = (start, end, lane_id)
+        return target if self.road.network.get_lane(target).is_reachable_from(self.position) else self.target_lane_index
 
     def step(self, dt: float) -> None:
         """Advance ``dt`` seconds; IDM's braking stops the vehicle but never reverses it (highway-env's vehicles
@@ -206,15 +212,9 @@ class BehaviorAwarePolicy(EgoPolicy):
         return [a for a in (IDLE, FASTER, SLOWER, LANE_LEFT, LANE_RIGHT) if a in available]
 
     @staticmethod
-    def _target_lane(ego, action: int) -> tuple:
-        """The lane index ``action`` would steer ``ego`` to."""
-        start, end, lane_id = ego.target_lane_index
-        if action not in (LANE_LEFT, LANE_RIGHT):
-            return ego.target_lane_index
-        lanes = len(ego.road.network.graph[start][end])
-        lane_id = int(np.clip(lane_id + (1 if action == LANE_RIGHT else -1), 0, lanes - 1))
-        target = (start, end, lane_id)
-        return target if ego.road.network.get_lane(target).is_reachable_from(ego.position) else ego.target_lane_index
+    def _target_lane(ego: PlannedVehicle, action: int) -> tuple:
+        """The lane index ``action`` (a DiscreteMetaAction index) would steer ``ego`` to."""
+        return ego.lane_after({LANE_LEFT: "LANE_LEFT", LANE_RIGHT: "LANE_RIGHT"}.get(action, "IDLE"))
 
     # --- the ego's predicted future -----------------------------------------------------------------------
     def _ego_future(
