@@ -27,7 +27,13 @@ from sklearn.decomposition import PCA
 from sklearn.mixture import BayesianGaussianMixture
 
 from generators.tae import TAE
-from generators.training import _to_tensors, candidate_latents, decode_latent_sets, model_inputs
+from generators.training import (
+    _to_tensors,
+    candidate_latents,
+    decode_latent_sets,
+    generation_latents,
+    model_inputs,
+)
 
 SWEEP_OFFSETS = (-3.0, -2.0, -1.0, 0.0, 0.5, 1.0, 1.5)
 DPGMM_THRESHOLDS = (0.05, 0.03, 0.01)
@@ -50,18 +56,6 @@ def displacement_errors(pred: torch.Tensor, truth: torch.Tensor) -> dict[str, fl
         }
     err = (pred - truth).norm(dim=-1)
     return {"ade_m": float(err.mean()), "fde_m": float(err[:, -1].mean())}
-
-
-def generation_latents(model: TAE, z: dict[str, torch.Tensor], generator: torch.Generator) -> dict:
-    """Six latent sets per agent [B, 6, ...] for generation: TAE's six behaviors with the remaining latent of the
-    most likely one encoded and of the five edited ones drawn from its standard-Gaussian prior, as the vanilla AAE
-    generates (encoded latent and five prior samples, :func:`candidate_latents`)."""
-    if model.vanilla:
-        return candidate_latents(model, z, generator)
-    lat = candidate_latents(model, z)
-    g = z["z_gauss"]
-    samples = torch.randn(g.shape[0], 5, g.shape[1], generator=generator)
-    return {**lat, "z_gauss": torch.cat([g.unsqueeze(1), samples], dim=1)}
 
 
 @torch.no_grad()

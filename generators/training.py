@@ -9,8 +9,12 @@ a share ``teacher_forcing`` of the labelled windows is decoded with the labels i
 latents, so the decoder learns what each intention and headway look like.
 In the diversity stage (the last
 ``diversity_epochs``) the diversity loss of eq. (diversity_loss) over the six behavior-conditioned decodings is added
-to the prediction loss, and the mode classifier learns to pick the candidate closest to the ground truth.
-Each phase has its own Adam optimizer with the paper's learning rates.
+to the prediction loss, and the mode classifier learns to pick the candidate closest to the ground truth. The
+most-likely decoding is the prediction, so the diversity loss holds it fixed (``diversity_detach_anchor``) and
+moves only the five edited behaviors, away from it and from each other; with ``diversity_remaining="prior"`` the
+edited behaviors decode prior samples of the remaining latent, as generation does (:func:`generation_latents`).
+Each phase has its own Adam optimizer with the paper's learning rates; over the last ``lr_decay_epochs`` epochs all
+four decay to zero on a cosine schedule (per mini-batch), so the weights end at a low-noise point.
 
 Steps (3) and (4) share one forward pass; their gradients are taken separately and applied by their own optimizers.
 """
@@ -29,6 +33,7 @@ from torch.nn import functional as fnn
 
 from generators.tae import N_INTENTIONS, TAE, TAEConfig, leader_state
 
+DIVERSITY_REMAINING = ("encoded", "prior")
 MODEL_KEYS = ("target_hist", "target_size", "nbr_hist", "nbr_mask", "nbr_size", "lane_nodes", "lane_rel", "lane_mask")
 
 
@@ -42,6 +47,12 @@ class TrainConfig:
         lr_pred, lr_adv, lr_disc, lr_semi: Adam learning rates of the four phases.
         diversity_epochs: final epochs that add the diversity loss and train the mode classifier.
         diversity_weight: weight of the diversity loss; diversity_sigma: sigma_d of eq. (diversity_loss) (m^2).
+        diversity_detach_anchor: hold the most-likely decoding fixed in the diversity loss (gradients flow into the
+            five edited behaviors only).
+        diversity_remaining: remaining latent of the five edited behaviors in the diversity stage: "encoded" (the
+            prediction modes) or "prior" (standard-Gaussian samples, as :func:`generation_latents`).
+        lr_decay_epochs: final epochs over which every learning rate decays to zero (cosine, per mini-batch);
+            0 keeps them constant.
         teacher_forcing: share of labelled windows decoded with their labels instead of the encoder's behavior
             latents (the rest teach the decoder to predict from what the encoder infers).
         seed: seed of initialization, shuffling and prior sampling.
@@ -56,6 +67,9 @@ class TrainConfig:
     diversity_epochs: int = 5
     diversity_weight: float = 1.0
     diversity_sigma: float = 100.0
+    diversity_detach_anchor: bool = True
+    diversity_remaining: str = "encoded"
+    lr_decay_epochs: int = 0
     teacher_forcing: float = 1.0
     seed: int = 0
 
@@ -73,6 +87,21 @@ class TrainConfig:
             raise ValueError(f"teacher_forcing must be within [0, 1], got {self.teacher_forcing!r}")
         if not 0 <= self.diversity_epochs <= self.epochs:
             raise ValueError(f"diversity_epochs must be within [0, epochs={self.epochs}], got {self.diversity_epochs}")
+        if not (isinstance(self.lr_decay_epochs, int) and 0 <= self.lr_decay_epochs <= self.epochs):
+            raise ValueError(f"lr_decay_epochs must be within [0, epochs={self.epochs}], got {self.lr_decay_epochs!r}")
+        if self.diversity_remaining not in DIVERSITY_REMAINING:
+            raise ValueError(
+                f"diversity_remaining must be one of {DIVERSITY_REMAINING}, got {self.diversity_remaining!r}"
+            )
+
+    def lr_factor(self, epoch: int, step: int, steps: int) -> float:
+        """Multiplier of every learning rate at mini-batch ``step`` of ``steps`` in 0-based ``epoch``: 1, then a
+        cosine from 1 towards 0 over the last ``lr_decay_epochs`` epochs."""
+        start = self.epochs - self.lr_decay_epochs
+        if self.lr_decay_epochs == 0 or epoch < start:
+            return 1.0
+        progress = ((epoch - start) * steps + step) / (self.lr_decay_epochs * steps)
+        return 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
 def init_weights(model: nn.Module, generator: torch.Generator) -> None:
@@ -156,14 +185,29 @@ def candidate_latents(model: TAE, z: dict[str, torch.Tensor], generator: torch.G
     return {"z_int": ints, "u": us, "z_gauss": z["z_gauss"].unsqueeze(1).expand(-1, 6, -1)}
 
 
+def generation_latents(model: TAE, z: dict[str, torch.Tensor], generator: torch.Generator) -> dict:
+    """Six latent sets per agent [B, 6, ...] for generation: TAE's six behaviors with the remaining latent of the
+    most likely one encoded and of the five edited ones drawn from its standard-Gaussian prior, as the vanilla AAE
+    generates (encoded latent and five prior samples, :func:`candidate_latents`)."""
+    if model.vanilla:
+        return candidate_latents(model, z, generator)
+    lat = candidate_latents(model, z)
+    g = z["z_gauss"]
+    samples = torch.randn(g.shape[0], 5, g.shape[1], generator=generator)
+    return {**lat, "z_gauss": torch.cat([g.unsqueeze(1), samples], dim=1)}
+
+
 def flat_latents(latents: dict[str, torch.Tensor]) -> torch.Tensor:
     """Concatenate latent sets [B, K, ...] in a fixed order -> [B, K, L]."""
     return torch.cat([latents[k] for k in ("z_int", "u", "z_gauss") if k in latents], dim=-1)
 
 
-def diversity_loss(trajs: torch.Tensor, sigma_d: float) -> torch.Tensor:
-    """Eq. (diversity_loss): mean over pairs i != j of exp(-D^2(x_i, x_j) / sigma_d); trajs [B, K, F, 2] (m)."""
+def diversity_loss(trajs: torch.Tensor, sigma_d: float, detach_anchor: bool = False) -> torch.Tensor:
+    """Eq. (diversity_loss): mean over pairs i != j of exp(-D^2(x_i, x_j) / sigma_d); trajs [B, K, F, 2] (m).
+    With ``detach_anchor`` the first trajectory of each set is a constant: only the others move."""
     k = trajs.shape[1]
+    if detach_anchor:
+        trajs = torch.cat([trajs[:, :1].detach(), trajs[:, 1:]], dim=1)
     flat = trajs.reshape(trajs.shape[0], k, -1)
     d2 = torch.cdist(flat, flat).pow(2)
     off = ~torch.eye(k, dtype=torch.bool)
@@ -269,7 +313,11 @@ class TAETrainer:
         if diversity:
             lat_sets = candidate_latents(m, out, self.generator)
             cands = decode_latent_sets(m, out, lat_sets)
-            loss_div = diversity_loss(cands, cfg.diversity_sigma)
+            if cfg.diversity_remaining == "prior" and not m.vanilla:
+                div_sets = decode_latent_sets(m, out, generation_latents(m, out, self.generator))
+            else:
+                div_sets = cands
+            loss_div = diversity_loss(div_sets, cfg.diversity_sigma, cfg.diversity_detach_anchor)
             scores = m.mode_scores(out["x"].detach(), cands.detach(), flat_latents(lat_sets).detach())
             best = (cands.detach() - fut.unsqueeze(1)).norm(dim=-1).mean(-1).argmin(-1)
             loss_cls = fnn.cross_entropy(scores, best)
@@ -459,6 +507,10 @@ def train_generator(
         sums: dict[str, float] = {}
         bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{train_config.epochs}", disable=not progress, leave=False)
         for i in bar:
+            factor = train_config.lr_factor(epoch, i, steps)
+            for name, opt in trainer.optimizers.items():
+                for group in opt.param_groups:
+                    group["lr"] = getattr(train_config, f"lr_{name}") * factor
             idx = order[i * bs : (i + 1) * bs]
             losses = trainer.step({k: v[idx] for k, v in train.items()}, diversity=diversity)
             for k, v in losses.items():

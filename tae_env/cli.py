@@ -103,6 +103,8 @@ def _cmd_train_generator(args: argparse.Namespace) -> int:
         seed=args.seed,
         diversity_epochs=min(args.diversity_epochs, args.epochs),
         diversity_weight=args.diversity_weight,
+        diversity_remaining=args.diversity_remaining,
+        lr_decay_epochs=min(args.lr_decay_epochs, args.epochs),
     )
     overrides = {"actor_channels": args.actor_channels, "lane_dim": args.lane_dim, "variant": args.variant}
     meta = train_generator(
@@ -325,6 +327,19 @@ def build_parser() -> argparse.ArgumentParser:
     tg.add_argument("--diversity-epochs", type=int, default=5, help="final epochs with the diversity loss (default 5)")
     tg.add_argument("--batch-size", type=int, default=32, help="mini-batch size (default 32, as the paper)")
     tg.add_argument("--diversity-weight", type=float, default=1.0, help="weight of the diversity loss (default 1)")
+    tg.add_argument(
+        "--diversity-remaining",
+        choices=["encoded", "prior"],
+        default="encoded",
+        help="remaining latent of the five edited behaviors in the diversity loss: the encoded one (prediction "
+        "modes) or prior samples (as generation draws them); default encoded",
+    )
+    tg.add_argument(
+        "--lr-decay-epochs",
+        type=int,
+        default=0,
+        help="final epochs over which all learning rates decay to zero on a cosine (default 0: constant)",
+    )
     tg.add_argument("--seed", type=int, default=0, help="seed of initialization, shuffling and prior samples")
     tg.add_argument(
         "--variant",

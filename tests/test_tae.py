@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import pickle
 
 import pytest
@@ -15,6 +16,7 @@ from generators.training import (
     TrainConfig,
     candidate_latents,
     decode_latent_sets,
+    diversity_loss,
     prior_from_labels,
     train_generator,
     train_path_state,
@@ -88,6 +90,41 @@ def test_same_seed_same_weights(batch):
     assert not torch.equal(weights[0], weights[2])
 
 
+def test_learning_rates_decay_on_a_cosine_over_the_last_epochs():
+    cfg = TrainConfig(epochs=4, diversity_epochs=2, lr_decay_epochs=2)
+    assert [cfg.lr_factor(e, 0, 10) for e in (0, 1)] == [1.0, 1.0]
+    assert cfg.lr_factor(2, 0, 10) == pytest.approx(1.0)
+    assert cfg.lr_factor(3, 0, 10) == pytest.approx(0.5)
+    assert cfg.lr_factor(3, 9, 10) == pytest.approx(0.5 * (1 + math.cos(math.pi * 0.95)))
+    factors = [cfg.lr_factor(e, i, 10) for e in (2, 3) for i in range(10)]
+    assert all(a > b for a, b in zip(factors, factors[1:], strict=False))
+    assert TrainConfig(epochs=4, diversity_epochs=2).lr_factor(3, 9, 10) == 1.0
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"lr_decay_epochs": 5}, "lr_decay_epochs"),
+        ({"lr_decay_epochs": -1}, "lr_decay_epochs"),
+        ({"diversity_remaining": "sampled"}, "diversity_remaining"),
+    ],
+)
+def test_bad_schedule_settings_raise(kw, match):
+    with pytest.raises(ValueError, match=match):
+        TrainConfig(epochs=4, diversity_epochs=2, **kw)
+
+
+def test_diversity_loss_with_a_detached_anchor_moves_only_the_others():
+    trajs = torch.randn(4, 6, 30, 2, requires_grad=True)
+    diversity_loss(trajs, 100.0, detach_anchor=True).backward()
+    assert torch.count_nonzero(trajs.grad[:, 0]) == 0
+    assert bool((trajs.grad[:, 1:].abs().sum((-1, -2)) > 0).all())
+    free = trajs.detach().clone().requires_grad_(True)
+    diversity_loss(free, 100.0).backward()
+    assert bool((free.grad[:, 0].abs().sum((-1, -2)) > 0).all())
+    assert float(diversity_loss(trajs, 100.0, True)) == pytest.approx(float(diversity_loss(trajs, 100.0)))
+
+
 def test_checkpoint_round_trip_is_exact(tmp_path, batch):
     b, prior = batch
     model = _model(prior)
@@ -128,7 +165,7 @@ def test_bad_checkpoints_fail_clearly(tmp_path, batch):
 
 def test_train_generator_resumes_to_identical_weights(tmp_path, tiny_dataset, monkeypatch):
     root, _ = tiny_dataset
-    cfg = TrainConfig(epochs=2, batch_size=16, diversity_epochs=1, seed=0)
+    cfg = TrainConfig(epochs=2, batch_size=16, diversity_epochs=1, lr_decay_epochs=1, diversity_remaining="prior")
     full = tmp_path / "full.safetensors"
     train_generator(root, full, cfg, SMALL, progress=False, max_train_windows=64)
     # kill a second run in the middle of epoch 2 (4 steps per epoch)
