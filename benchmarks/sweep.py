@@ -282,18 +282,16 @@ def make_header(config: SweepConfig) -> dict[str, Any]:
     """The first line of the results file."""
     import platform
 
-    from generators.model_store import default_checkpoint_path
+    from generators.model_store import checkpoint_identity
 
-    ckpt = config.env_config.get("checkpoint") or str(default_checkpoint_path())
-    if not Path(ckpt).is_file():
-        raise ValueError(f"checkpoint {ckpt!r} does not exist")
+    checkpoint = checkpoint_identity(config.env_config.get("checkpoint"))
     return {
         "format": FORMAT,
         "config": config.to_dict(),
         "settings": [{**asdict(s), "behavior": s.behavior()} for s in config.settings()],
         "seeds": config.seeds(),
         "package_version": _package_version(),
-        "checkpoint": {"path": str(ckpt), "sha256": _sha256(ckpt)},
+        "checkpoint": checkpoint,
         "policy_sha256": _sha256(config.policy) if Path(config.policy).is_file() else None,
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
     }

@@ -6,11 +6,35 @@ from importlib import resources
 from pathlib import Path
 
 DEFAULT_CHECKPOINT = "data/tae_default.safetensors"
+# the default checkpoint of package 0.1.0, kept so that results stored with it can be rerun
+# (``config={"checkpoint": str(previous_checkpoint_path("0.1.0"))}``)
+PREVIOUS_CHECKPOINTS = {"0.1.0": "data/tae_0.1.0.safetensors"}
 
 
 def default_checkpoint_path() -> Path:
     """Path of the bundled default checkpoint."""
     return Path(str(resources.files("generators").joinpath(DEFAULT_CHECKPOINT)))
+
+
+def previous_checkpoint_path(version: str) -> Path:
+    """Path of the default checkpoint that package ``version`` shipped (see ``PREVIOUS_CHECKPOINTS``)."""
+    if version not in PREVIOUS_CHECKPOINTS:
+        raise ValueError(f"no kept checkpoint of package version {version!r}; kept: {sorted(PREVIOUS_CHECKPOINTS)}")
+    return Path(str(resources.files("generators").joinpath(PREVIOUS_CHECKPOINTS[version])))
+
+
+def checkpoint_identity(path: str | Path | None = None) -> dict[str, str]:
+    """``{"path", "sha256"}`` of a checkpoint file (the bundled default if ``path`` is None), for result files."""
+    import hashlib
+
+    path = Path(path or default_checkpoint_path())
+    if not path.is_file():
+        raise ValueError(f"checkpoint {str(path)!r} does not exist")
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return {"path": str(path), "sha256": h.hexdigest()}
 
 
 def load(path: str | Path | None = None):
