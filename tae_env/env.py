@@ -1075,6 +1075,8 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
       episode of the benchmark sweeps (``inference_backend="torchscript"`` runs the torch module as before).
       Collision fault within v0: an offset collision in which neither vehicle drifts toward the other now blames
       the rear vehicle (before: the first of the pair's rows).
+      Package 0.2.0 bundles a retrained TAE (sha256 ``db6be3c1...``), so its traffic differs from 0.1.0's; results
+      of 0.1.0 are rerun with ``config={"checkpoint": str(generators.model_store.previous_checkpoint_path("0.1.0"))}``.
     """
 
     SCENARIO = "highway"
@@ -1094,8 +1096,8 @@ class TAEStressMergeEnv(_TAEStress, MergeEnv):
     duration is 20 s; vehicles leaving the end of the road are removed.
 
     ## Version History
-    * v0: initial version; the ``cpu`` inference backend by default and the rear vehicle's fault in offset
-      collisions without drift, as for TAE-Stress-v0.
+    * v0: initial version; the ``cpu`` inference backend by default, the rear vehicle's fault in offset
+      collisions without drift and package 0.2.0's retrained TAE, as for TAE-Stress-v0.
     """
 
     SCENARIO = "merge"
