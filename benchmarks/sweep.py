@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import hashlib
 import io
 import json
 import math
@@ -259,14 +258,6 @@ def _run_ray(tasks: list, workers: int, address: str | None, sink) -> None:
 
 
 # --- the results file -------------------------------------------------------------------------------------------
-def _sha256(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _package_version() -> str:
     from importlib import metadata
 
@@ -282,6 +273,7 @@ def make_header(config: SweepConfig) -> dict[str, Any]:
     """The first line of the results file."""
     import platform
 
+    from generators.dataset import file_sha256
     from generators.model_store import checkpoint_identity
 
     checkpoint = checkpoint_identity(config.env_config.get("checkpoint"))
@@ -292,7 +284,7 @@ def make_header(config: SweepConfig) -> dict[str, Any]:
         "seeds": config.seeds(),
         "package_version": _package_version(),
         "checkpoint": checkpoint,
-        "policy_sha256": _sha256(config.policy) if Path(config.policy).is_file() else None,
+        "policy_sha256": file_sha256(Path(config.policy)) if Path(config.policy).is_file() else None,
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
     }
 

@@ -25,16 +25,12 @@ def previous_checkpoint_path(version: str) -> Path:
 
 def checkpoint_identity(path: str | Path | None = None) -> dict[str, str]:
     """``{"path", "sha256"}`` of a checkpoint file (the bundled default if ``path`` is None), for result files."""
-    import hashlib
+    from generators.dataset import file_sha256
 
     path = Path(path or default_checkpoint_path())
     if not path.is_file():
         raise ValueError(f"checkpoint {str(path)!r} does not exist")
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return {"path": str(path), "sha256": h.hexdigest()}
+    return {"path": str(path), "sha256": file_sha256(path)}
 
 
 def load(path: str | Path | None = None):

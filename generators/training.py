@@ -314,7 +314,9 @@ class TAETrainer:
             lat_sets = candidate_latents(m, out, self.generator)
             cands = decode_latent_sets(m, out, lat_sets)
             if cfg.diversity_remaining == "prior" and not m.vanilla:
-                div_sets = decode_latent_sets(m, out, generation_latents(m, out, self.generator))
+                # the most-likely set is the same as in cands: decode only the five edited ones
+                edited = {k: v[:, 1:] for k, v in generation_latents(m, out, self.generator).items()}
+                div_sets = torch.cat([cands[:, :1], decode_latent_sets(m, out, edited)], dim=1)
             else:
                 div_sets = cands
             loss_div = diversity_loss(div_sets, cfg.diversity_sigma, cfg.diversity_detach_anchor)

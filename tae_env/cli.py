@@ -181,7 +181,9 @@ def _cmd_eval_agent(args: argparse.Namespace) -> int:
     )
     result = evaluate(config, workers=args.workers, progress=not args.quiet)
     result["command"] = "tae-stress " + " ".join(sys.argv[1:])
-    if args.env.startswith("TAE-Stress"):
+    from tae_env import ENV_IDS
+
+    if args.env in ENV_IDS:
         from generators.model_store import checkpoint_identity
 
         result["checkpoint"] = checkpoint_identity((env_config or {}).get("checkpoint"))
