@@ -189,7 +189,9 @@ def _cmd_eval_agent(args: argparse.Namespace) -> int:
         result["checkpoint"] = checkpoint_identity((env_config or {}).get("checkpoint"))
     print(markdown(result))
     if args.json:
-        atomic_write_json(Path(args.json), result)
+        from generators.evaluation import json_safe
+
+        atomic_write_json(Path(args.json), json_safe(result))  # a t interval of one episode is NaN -> null
         print(f"wrote {args.json}")
     return 0
 

@@ -157,3 +157,10 @@ def test_eval_agent_cli_writes_json(tmp_path, capsys):
     assert data["summary"]["episodes"] == 2 and len(data["episodes"]) == 2
     assert main(["eval-agent", "--policy", "idm", "--offset", "1", "--episodes", "1", "--quiet"]) == 2
     np.testing.assert_equal(data["seeds"], [0, 1])
+    from generators.model_store import checkpoint_identity
+
+    assert data["checkpoint"] == checkpoint_identity()
+    # one episode: its t interval is undefined and is written as null, not as invalid JSON
+    one = tmp_path / "one.json"
+    assert main(["eval-agent", "--policy", "idm", "--episodes", "1", "--quiet", "--json", str(one)]) == 0
+    assert json.loads(one.read_text())["summary"]["ego_mean_speed_mps_ci95"] == [None, None]
