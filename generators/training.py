@@ -228,10 +228,10 @@ class TAETrainer:
         disc = [p for d in model.discriminators() for p in d.parameters()]
         self.pred_params = feat + enc + dec + list(model.mode_classifier.parameters())
         self.semi_params = feat + enc
-        self.opt_pred = torch.optim.Adam(self.pred_params, lr=config.lr_pred)
-        self.opt_adv = torch.optim.Adam(enc, lr=config.lr_adv)
-        self.opt_disc = torch.optim.Adam(disc, lr=config.lr_disc)
-        self.opt_semi = torch.optim.Adam(self.semi_params, lr=config.lr_semi)
+        self.opt_pred = torch.optim.Adam(self.pred_params, lr=config.lr_pred, foreach=True)
+        self.opt_adv = torch.optim.Adam(enc, lr=config.lr_adv, foreach=True)
+        self.opt_disc = torch.optim.Adam(disc, lr=config.lr_disc, foreach=True)
+        self.opt_semi = torch.optim.Adam(self.semi_params, lr=config.lr_semi, foreach=True)
         freq = torch.tensor(model.cfg.intention_prior)
         # inverse-square-root class weights: rare lane changes are learned without drowning the keep class
         self.class_weights = (freq**-0.5) / (freq**-0.5 * freq).sum()
@@ -256,11 +256,13 @@ class TAETrainer:
         inputs = model_inputs(batch)
         fut = batch["target_fut"]
         n = fut.shape[0]
+        # one pass of the feature extractor serves all phases: (1) and (2) do not update it, so they see its
+        # output detached, and (3)-(4) backpropagate into it from the same graph
+        lead = leader_state(inputs)
+        x = m.features(inputs, lead)
+        x_fixed = x.detach()
         # (1) adversarial generation loss -> G (features fixed)
-        with torch.no_grad():
-            lead_fixed = leader_state(inputs)
-            x_fixed = m.features(inputs, lead_fixed)
-        z = m.encode_features(x_fixed, lead_fixed)
+        z = m.encode_features(x_fixed, lead)
         d_fake = self._discriminate(z)
         loss_adv = torch.stack([-fnn.softplus(d).mean() for d in d_fake]).mean()  # log(1 - sigmoid(d))
         self.opt_adv.zero_grad(set_to_none=True)
@@ -269,7 +271,7 @@ class TAETrainer:
         # (2) discrimination loss -> D_i
         prior = self._prior(n)
         with torch.no_grad():
-            z = m.encode_features(x_fixed, lead_fixed)
+            z = m.encode_features(x_fixed, lead)
         d_real = self._discriminate(prior)
         d_fake = self._discriminate(z)
         loss_disc = torch.stack([_bce(r, True) + _bce(f, False) for r, f in zip(d_real, d_fake, strict=True)]).mean()
@@ -277,7 +279,7 @@ class TAETrainer:
         loss_disc.backward()
         self.opt_disc.step()
         # (3) semi-supervised loss on labelled windows and (4) prediction loss, one forward pass
-        out = m(inputs, decode=False)
+        out = {**m.encode_features(x, lead), "x": x, "lead": lead}
         int_label = batch["intention_label"].long()
         has_int = (int_label >= 0) & (not m.vanilla)
         hw = batch["headway_label"]
