@@ -364,7 +364,7 @@ def _encode(
     hidden = np.maximum(xt[:, :width], np.float32(0.0))
     hidden = _linear_relu(hidden, mats[3], vecs[3])
     heads = np.dot(hidden, mats[4]) + vecs[4]  # [B, 3 + 1 + G]: intention logits, score, z_gauss
-    # the decoder's first layer on z_gauss and the context (its z_int term is added in _decode)
+    # the decoder's first layer on z_gauss and the context (its z_int and u terms are added in _decode)
     dec_base = np.dot(np.ascontiguousarray(heads[:, 4:]), mats[5]) + vecs[5]
     if xt.shape[1] > width:
         dec_base += np.dot(np.ascontiguousarray(xt[:, width:]), mats[6])
@@ -396,6 +396,7 @@ def _decode(
     v_given,
     origin,
     w_int,
+    w_u,
     w2,
     b2,
     w3,
@@ -414,7 +415,7 @@ def _decode(
     for b in range(b_count):
         u[b] = u_enc[b] if np.isnan(u_fixed[b]) else np.float32(u_fixed[b])
         for j in range(width):
-            h1[b, j] = dec_base[b, j]
+            h1[b, j] = dec_base[b, j] + u[b] * w_u[j]
         for k in range(3):
             zk = z_enc[b, k] if intention[b] < 0 else (np.float32(1.0) if intention[b] == k else np.float32(0.0))
             for j in range(width):
@@ -596,7 +597,9 @@ class CpuTAE:
         f1, f2 = f.fuse[0], f.fuse[2]
         t1, t2 = model.enc_trunk[0], model.enc_trunk[2]
         dec = [model.decoder[0], model.decoder[2], model.decoder[4]]
-        w1 = _np(dec[0].weight).T  # rows: z_int (3), z_gauss (G), context (C)
+        w1 = _np(dec[0].weight).T  # rows: z_int (3), z_gauss (G), context (C), score u (1, if the decoder sees it)
+        # the score's row is added in _decode (zeros for a decoder that does not see it)
+        w_u = w1[-1] if model.decoder_sees_u else np.zeros(w1.shape[1], np.float32)
         g = cfg.gauss_dim
         f2w, f2b = _np(f2.weight).T, _np(f2.bias)
         t1w = _np(t1.weight).T
@@ -606,7 +609,7 @@ class CpuTAE:
             wc, bc = _np(model.dec_context.weight).T, _np(model.dec_context.bias)
             x_w.append(_fold(f2w, wc))
             x_b.append(_fold(f2b[None], wc)[0] + bc)
-            w_ctx = w1[3 + g :]
+            w_ctx = w1[3 + g : 3 + g + cfg.decoder_context_dim]
         heads = (model.enc_int, model.enc_agg, model.enc_gauss)
         #: the dense layers' weights and biases: 0 projections, 1 fusion, 2 folded trunk and context, 3 trunk,
         #: 4 heads (intention 3, aggressiveness 1, gaussian G), 5 z_gauss's rows of the decoder's first layer (with
@@ -637,6 +640,7 @@ class CpuTAE:
         )
         self._dec = (
             np.ascontiguousarray(w1[:3]),
+            np.ascontiguousarray(w_u),
             _np(dec[1].weight).T.copy(),
             _np(dec[1].bias),
             _np(dec[2].weight).T.copy(),
@@ -698,7 +702,7 @@ class CpuTAE:
             The leader state ``lead`` [B, 5] (gap m, speed m/s, has, present vx, vy m/s) also as ``gap``,
             ``speed``, ``has`` (bool) and ``v0`` [B, 2]; the latents ``int_logits`` [B, 3], ``z_int`` [B, 3],
             ``u`` [B] (standard score of ln tau), ``z_gauss`` [B, G]; and ``dec_base`` [B, hidden], the decoder's
-            first layer on everything but z_int.
+            first layer on everything but z_int and the score u.
         """
         mask = np.ascontiguousarray(mask, dtype=np.bool_)
         lead, logits, z_int, u, z_gauss, dec_base = _encode(

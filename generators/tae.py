@@ -57,6 +57,9 @@ class TAEConfig:
         gauss_dim: size of the remaining latent z_gauss (the paper: 6; the vanilla AAE uses gauss_dim + 4).
         decoder_hidden: width of the decoder's hidden layers.
         decoder_context_dim: size of the projection of x the decoder also sees (0 = latents only).
+        decoder_headway_input: the decoder's fully-connected layers also see the aggressiveness score u, not only
+            the rollout through tau, so a driver's desired speed and response time can go with its headway as they
+            do in traffic (checkpoints of 0.2.0 and before were trained without it).
         future_steps, history_steps: trajectory lengths at 10 Hz.
         agg_mu, agg_sigma: log-normal prior of the time headway (mean and std of ln tau, tau in s).
         intention_prior: class frequencies of keep, left, right (the categorical prior).
@@ -70,6 +73,7 @@ class TAEConfig:
     gauss_dim: int = 6
     decoder_hidden: int = 128
     decoder_context_dim: int = 16
+    decoder_headway_input: bool = True
     future_steps: int = 30
     history_steps: int = 20
     agg_mu: float = 1.0
@@ -115,11 +119,13 @@ class TAEConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> TAEConfig:
-        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError``."""
+        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError``. A dict without
+        ``decoder_headway_input`` (written by 0.2.0 or before) gets ``False``, the decoder it was trained with."""
         unknown = sorted(set(data) - set(cls.__dataclass_fields__))
         if unknown:
             raise ValueError(f"unknown TAEConfig keys {unknown}; allowed: {sorted(cls.__dataclass_fields__)}")
         d = dict(data)
+        d.setdefault("decoder_headway_input", False)  # configs written before the field existed
         if "intention_prior" in d:
             d["intention_prior"] = tuple(d["intention_prior"])
         return cls(**d)
@@ -465,7 +471,8 @@ class TAE(nn.Module):
             self.disc_gauss = _mlp([cfg.gauss_dim, 64, 64, 1])
         self.dec_context = nn.Linear(d, cfg.decoder_context_dim) if cfg.decoder_context_dim else None
         h = cfg.decoder_hidden
-        fc_in = cfg.latent_dim - (0 if self.vanilla else 1) + cfg.decoder_context_dim
+        self.decoder_sees_u = cfg.decoder_headway_input and not self.vanilla
+        fc_in = cfg.latent_dim - (0 if self.vanilla or self.decoder_sees_u else 1) + cfg.decoder_context_dim
         self.decoder = _mlp([fc_in, h, h, cfg.future_steps * 2 + 2])
         self.mode_classifier = _mlp([d + cfg.future_steps * 2 + cfg.latent_dim, 64, 1])
 
@@ -567,6 +574,8 @@ class TAE(nn.Module):
         parts = [z_int, z_gauss]
         if self.dec_context is not None:
             parts.append(self.dec_context(x))
+        if self.decoder_sees_u:
+            parts.append(u)
         raw = self.decoder(torch.cat(parts, dim=-1))
         res = raw[:, : cfg.future_steps * 2].reshape(-1, cfg.future_steps, 2) * (POS_SCALE_M / 10.0)
         t = torch.arange(1, cfg.future_steps + 1, dtype=raw.dtype, device=raw.device) * DT_S

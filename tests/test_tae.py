@@ -50,19 +50,48 @@ def test_shapes_and_dtypes(batch):
     assert cands.shape == (32, 6, 30, 2)
 
 
+def test_decoder_sees_the_aggressiveness_score_and_old_configs_keep_their_decoder(batch):
+    b, prior = batch
+    model = _model(prior)
+    assert model.cfg.decoder_headway_input and TAEConfig.from_dict(model.cfg.to_dict()) == model.cfg
+    legacy = model.cfg.to_dict()
+    del legacy["decoder_headway_input"]  # as written by 0.2.0 and before
+    assert not TAEConfig.from_dict(legacy).decoder_headway_input
+    old = _model(prior, decoder_headway_input=False)
+    assert old.decoder[0].in_features == model.decoder[0].in_features - 1
+    # the score changes the decoder's desired speed directly, not only the rollout's headway
+    with torch.no_grad():
+        out = model(b, decode=False)
+        args = (out["z_int"], out["z_gauss"], out["x"], out["lead"]["v0"])
+        slow = model.decoder_terms(args[0], out["u"] + 1.0, *args[1:])
+        fast = model.decoder_terms(args[0], out["u"] - 1.0, *args[1:])
+        same = (
+            old.decoder_terms(args[0], out["u"] + 1.0, *args[1:]),
+            old.decoder_terms(args[0], out["u"] - 1.0, *args[1:]),
+        )
+    assert not torch.allclose(slow[2], fast[2])  # desired speed
+    torch.testing.assert_close(same[0][2], same[1][2])
+
+
 def test_every_loss_decreases_on_a_fixed_batch(batch):
     b, prior = batch
     model = _model(prior)
     # the supervised phases, with the adversarial game frozen (it is tested on its own below)
-    trainer = TAETrainer(model, TrainConfig(seed=0, lr_pred=1e-3, lr_semi=1e-3, lr_adv=1e-12, lr_disc=1e-12))
+    settings = TrainConfig(seed=0, lr_pred=1e-3, lr_semi=1e-3, lr_adv=1e-12, lr_disc=1e-12)
+    trainer = TAETrainer(model, settings)
+    first = trainer.step(b)
+    for _ in range(40):
+        last = trainer.step(b)
+    assert last["pred"] < first["pred"]
+    assert last["semi"] < first["semi"]
+    # the diversity stage: the diversity loss is minimized (trajectories pushed apart) and the mode classifier
+    # learns; on one fixed batch the diversity term may cost prediction, so that is checked above
+    trainer = TAETrainer(_model(prior), settings)
     first = trainer.step(b, diversity=True)
     for _ in range(40):
         last = trainer.step(b, diversity=True)
-    assert last["pred"] < first["pred"]
-    assert last["semi"] < first["semi"]
     assert last["cls"] < first["cls"]
-    # the diversity loss is minimized (trajectories pushed apart)
-    assert last["div"] < first["div"]
+    assert last["div"] < 0.8 * first["div"]
     # adversarial game: the discriminator gets better at first when trained alone
     disc_only = TAETrainer(_model(prior), TrainConfig(seed=1, lr_disc=1e-2, lr_adv=1e-12))
     d0 = disc_only.step(b)["disc"]
