@@ -119,13 +119,11 @@ class TAEConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> TAEConfig:
-        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError``. A dict without
-        ``decoder_headway_input`` (written by 0.2.0 or before) gets ``False``, the decoder it was trained with."""
+        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError``, missing ones take the defaults."""
         unknown = sorted(set(data) - set(cls.__dataclass_fields__))
         if unknown:
             raise ValueError(f"unknown TAEConfig keys {unknown}; allowed: {sorted(cls.__dataclass_fields__)}")
         d = dict(data)
-        d.setdefault("decoder_headway_input", False)  # configs written before the field existed
         if "intention_prior" in d:
             d["intention_prior"] = tuple(d["intention_prior"])
         return cls(**d)

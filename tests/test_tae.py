@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from generators import dataset as ds
-from generators.checkpoint import load_checkpoint, read_metadata, save_checkpoint
+from generators.checkpoint import legacy_config, load_checkpoint, read_metadata, save_checkpoint
 from generators.tae import TAE, TAEConfig
 from generators.training import (
     TAETrainer,
@@ -56,7 +56,8 @@ def test_decoder_sees_the_aggressiveness_score_and_old_configs_keep_their_decode
     assert model.cfg.decoder_headway_input and TAEConfig.from_dict(model.cfg.to_dict()) == model.cfg
     legacy = model.cfg.to_dict()
     del legacy["decoder_headway_input"]  # as written by 0.2.0 and before
-    assert not TAEConfig.from_dict(legacy).decoder_headway_input
+    assert TAEConfig.from_dict(legacy).decoder_headway_input  # new configs get the new decoder
+    assert not TAEConfig.from_dict(legacy_config(legacy)).decoder_headway_input  # old checkpoints keep theirs
     old = _model(prior, decoder_headway_input=False)
     assert old.decoder[0].in_features == model.decoder[0].in_features - 1
     # the score changes the decoder's desired speed directly, not only the rollout's headway
