@@ -106,7 +106,12 @@ def _cmd_train_generator(args: argparse.Namespace) -> int:
         diversity_remaining=args.diversity_remaining,
         lr_decay_epochs=min(args.lr_decay_epochs, args.epochs),
     )
-    overrides = {"actor_channels": args.actor_channels, "lane_dim": args.lane_dim, "variant": args.variant}
+    overrides = {
+        "actor_channels": args.actor_channels,
+        "lane_dim": args.lane_dim,
+        "variant": args.variant,
+        "decoder_headway_input": args.decoder_headway_input,
+    }
     meta = train_generator(
         args.data,
         args.out,
@@ -357,6 +362,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tg.add_argument("--actor-channels", type=int, default=32, help="channels of the history CNN (default 32)")
     tg.add_argument("--lane-dim", type=int, default=32, help="lane-node feature size (default 32)")
+    tg.add_argument(
+        "--decoder-headway-input",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the decoder's layers also see the aggressiveness score (default); --no-decoder-headway-input gives "
+        "the decoder of package 0.2.0 and before, where the score acts only through the rollout's headway",
+    )
     tg.add_argument("--max-train-windows", type=int, default=None, help="use only the first N training windows")
     tg.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1), help="torch CPU threads")
     tg.add_argument("--resume", action="store_true", help="continue an interrupted run with the same settings")

@@ -73,3 +73,16 @@ def test_every_help_page_renders(command, capsys):
         build_parser().parse_args([*command, "--help"])
     assert exit_info.value.code == 0
     assert "usage: tae-stress" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("flag", ["--decoder-headway-input", "--no-decoder-headway-input"])
+def test_train_generator_picks_the_decoder(tmp_path, tiny_dataset, flag):
+    from generators.checkpoint import load_checkpoint
+
+    root, _ = tiny_dataset
+    out = tmp_path / "tae.safetensors"
+    args = ["train-generator", "--data", str(root), "--out", str(out), "--epochs", "1", "--diversity-epochs", "0"]
+    assert main([*args, "--max-train-windows", "64", "--threads", "1", "--quiet", flag]) == 0
+    model, meta = load_checkpoint(out)
+    assert model.cfg.decoder_headway_input is (flag == "--decoder-headway-input")
+    assert meta["config"]["decoder_headway_input"] is model.cfg.decoder_headway_input
