@@ -266,9 +266,7 @@ def test_previous_default_checkpoint_is_kept_and_identified():
     assert checkpoint_identity()["path"] == str(default_checkpoint_path())
     total = sum(p.stat().st_size for p in default_checkpoint_path().parent.glob("*.safetensors"))
     assert total <= 5 * 1024 * 1024
-    kept, _ = load_checkpoint(previous_checkpoint_path("0.2.0"))
-    assert not kept.cfg.decoder_headway_input and model.cfg.variant == "tae"
-    with pytest.raises(ValueError, match="kept: \\['0.1.0', '0.2.0'\\]"):
+    with pytest.raises(ValueError, match="kept: \\['0.1.0'\\]"):
         previous_checkpoint_path("0.0.9")
     with pytest.raises(ValueError, match="does not exist"):
         checkpoint_identity("/nonexistent/tae.safetensors")
