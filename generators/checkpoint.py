@@ -65,16 +65,10 @@ def read_metadata(path: str | os.PathLike) -> dict:
     return meta
 
 
-def legacy_config(config: dict) -> dict:
-    """A stored model config with the fields that checkpoints written before them lack set to what those
-    checkpoints were trained with: ``decoder_headway_input=False`` (0.2.0 and before)."""
-    return {"decoder_headway_input": False, **config}
-
-
 def load_checkpoint(path: str | os.PathLike) -> tuple[TAE, dict]:
     """Build the model a checkpoint describes and load its weights; returns (model in eval mode, metadata)."""
     meta = read_metadata(path)
-    model = TAE(TAEConfig.from_dict(legacy_config(meta["config"])))
+    model = TAE(TAEConfig.from_dict(meta["config"]))
     try:
         with safe_open(str(path), framework="pt") as fh:
             tensors = {k: fh.get_tensor(k) for k in fh.keys()}  # noqa: SIM118 (safe_open has no __iter__)

@@ -58,8 +58,8 @@ class TAEConfig:
         decoder_hidden: width of the decoder's hidden layers.
         decoder_context_dim: size of the projection of x the decoder also sees (0 = latents only).
         decoder_headway_input: the decoder's fully-connected layers also see the aggressiveness score u, not only
-            the rollout through tau, so a driver's desired speed and response time can go with its headway as they
-            do in traffic (checkpoints of 0.2.0 and before were trained without it).
+            the rollout through tau, so a driver's desired speed and response time can go with its headway (off by
+            default, as in the bundled checkpoint: see the README on what it changes).
         future_steps, history_steps: trajectory lengths at 10 Hz.
         agg_mu, agg_sigma: log-normal prior of the time headway (mean and std of ln tau, tau in s).
         intention_prior: class frequencies of keep, left, right (the categorical prior).
@@ -73,7 +73,7 @@ class TAEConfig:
     gauss_dim: int = 6
     decoder_hidden: int = 128
     decoder_context_dim: int = 16
-    decoder_headway_input: bool = True
+    decoder_headway_input: bool = False
     future_steps: int = 30
     history_steps: int = 20
     agg_mu: float = 1.0

@@ -365,9 +365,9 @@ def build_parser() -> argparse.ArgumentParser:
     tg.add_argument(
         "--decoder-headway-input",
         action=argparse.BooleanOptionalAction,
-        default=True,
-        help="the decoder's layers also see the aggressiveness score (default); --no-decoder-headway-input gives "
-        "the decoder of package 0.2.0 and before, where the score acts only through the rollout's headway",
+        default=False,
+        help="let the decoder's layers also see the aggressiveness score, not only the rollout's headway (default "
+        "off, as the bundled checkpoint; better prediction and DPGMM counts, a weaker aggressive knob in closed loop)",
     )
     tg.add_argument("--max-train-windows", type=int, default=None, help="use only the first N training windows")
     tg.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1), help="torch CPU threads")

@@ -45,7 +45,8 @@ def _scene(rng: np.random.Generator, vehicles: int, lanes: int = 40, hist: int =
     [
         (TAEConfig(), 14),
         (TAEConfig(actor_channels=16, lane_dim=8, feature_dim=64, decoder_hidden=48, decoder_context_dim=0), 6),
-        (TAEConfig(decoder_headway_input=False), 9),  # the decoder of checkpoints 0.2.0 and before
+        (TAEConfig(decoder_headway_input=True), 9),  # the decoder that also sees the aggressiveness score
+        (TAEConfig(decoder_headway_input=True, decoder_context_dim=0), 5),
     ],
 )
 def test_cpu_twin_matches_torch(config, vehicles):

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from generators import dataset as ds
-from generators.checkpoint import legacy_config, load_checkpoint, read_metadata, save_checkpoint
+from generators.checkpoint import load_checkpoint, read_metadata, save_checkpoint
 from generators.tae import TAE, TAEConfig
 from generators.training import (
     TAETrainer,
@@ -50,15 +50,14 @@ def test_shapes_and_dtypes(batch):
     assert cands.shape == (32, 6, 30, 2)
 
 
-def test_decoder_sees_the_aggressiveness_score_and_old_configs_keep_their_decoder(batch):
+def test_decoder_can_see_the_aggressiveness_score_and_old_configs_keep_their_decoder(batch):
     b, prior = batch
-    model = _model(prior)
-    assert model.cfg.decoder_headway_input and TAEConfig.from_dict(model.cfg.to_dict()) == model.cfg
+    model = _model(prior, decoder_headway_input=True)
+    assert TAEConfig.from_dict(model.cfg.to_dict()) == model.cfg
     legacy = model.cfg.to_dict()
-    del legacy["decoder_headway_input"]  # as written by 0.2.0 and before
-    assert TAEConfig.from_dict(legacy).decoder_headway_input  # new configs get the new decoder
-    assert not TAEConfig.from_dict(legacy_config(legacy)).decoder_headway_input  # old checkpoints keep theirs
-    old = _model(prior, decoder_headway_input=False)
+    del legacy["decoder_headway_input"]  # as written by 0.2.0 and before: the decoder without the score
+    assert not TAEConfig.from_dict(legacy).decoder_headway_input
+    old = _model(prior)
     assert old.decoder[0].in_features == model.decoder[0].in_features - 1
     # the score changes the decoder's desired speed directly, not only the rollout's headway
     with torch.no_grad():
