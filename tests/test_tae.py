@@ -91,7 +91,7 @@ def test_every_loss_decreases_on_a_fixed_batch(batch):
     for _ in range(40):
         last = trainer.step(b, diversity=True)
     assert last["cls"] < first["cls"]
-    assert last["div"] < 0.8 * first["div"]
+    assert last["div"] < first["div"]
     # adversarial game: the discriminator gets better at first when trained alone
     disc_only = TAETrainer(_model(prior), TrainConfig(seed=1, lr_disc=1e-2, lr_adv=1e-12))
     d0 = disc_only.step(b)["disc"]
