@@ -406,6 +406,7 @@ def _decode(
     sigma,
     res_scale,
     n_sub,
+    speed_margin,
 ):  # pragma: no cover - compiled
     """Behavior latents, decoder layers and the car-following rollout -> (plans [B, F, 2] in the frame of
     ``origin`` [B, 2] (m), desired speeds [B] (m/s), finite [B] bool); see :meth:`CpuTAE.decode`."""
@@ -437,7 +438,7 @@ def _decode(
         lo[j] = min(int(np.floor(t)), n_sub - 1)
         frac[j] = t - lo[j]
     for b in range(b_count):
-        decoded = np.float32(lead[b, 3] + np.float32(5.0) * np.tanh(raw[b, 2 * f]))
+        decoded = np.float32(lead[b, 3] + np.float32(speed_margin) + np.float32(5.0) * np.tanh(raw[b, 2 * f]))
         vd = decoded if np.isnan(v_given[b]) else np.float32(v_given[b])
         v_desired[b] = vd
         relax = np.float32(0.5) + np.float32(4.5) / (np.float32(1.0) + np.exp(-raw[b, 2 * f + 1]))
@@ -648,6 +649,7 @@ class CpuTAE:
         )
         self.mu, self.sigma = float(cfg.agg_mu), float(cfg.agg_sigma)
         self.n_sub = int(round(cfg.future_steps * DT_S / SUBSTEP_S))
+        self.speed_margin = float(cfg.desired_speed_margin)
         self._buffers: dict[tuple[int, int], tuple[np.ndarray, ...]] = {}
 
     def _cnn(self, v: int, h: int) -> tuple:
@@ -773,4 +775,5 @@ class CpuTAE:
             self.sigma,
             POS_SCALE_M / 10.0,
             self.n_sub,
+            self.speed_margin,
         )

@@ -60,6 +60,11 @@ class TAEConfig:
         decoder_headway_input: the decoder's fully-connected layers also see the aggressiveness score u, not only
             the rollout through tau, so a driver's desired speed and response time can go with its headway (off by
             default, as in the bundled checkpoint: see the README on what it changes).
+        desired_speed_margin: centre of the decoded desired speed above the present speed (m/s); the decoder
+            moves it by up to +-5 m/s. A follower's desired speed is hidden while its leader holds it back (the
+            rollout then follows the headway and the loss has no gradient for it), so it stays near this centre:
+            a positive margin lets a shorter headway make a follower close in, as drivers who are held back do
+            (0 in checkpoints of 0.2.0 and before).
         future_steps, history_steps: trajectory lengths at 10 Hz.
         agg_mu, agg_sigma: log-normal prior of the time headway (mean and std of ln tau, tau in s).
         intention_prior: class frequencies of keep, left, right (the categorical prior).
@@ -74,6 +79,7 @@ class TAEConfig:
     decoder_hidden: int = 128
     decoder_context_dim: int = 16
     decoder_headway_input: bool = False
+    desired_speed_margin: float = 0.0
     future_steps: int = 30
     history_steps: int = 20
     agg_mu: float = 1.0
@@ -99,6 +105,9 @@ class TAEConfig:
             raise ValueError(f"actor_channels must be even, got {self.actor_channels}")
         if self.decoder_context_dim < 0:
             raise ValueError(f"decoder_context_dim must be >= 0, got {self.decoder_context_dim!r}")
+        if not (isinstance(self.desired_speed_margin, int | float) and 0.0 <= self.desired_speed_margin <= 10.0):
+            raise ValueError(f"desired_speed_margin must be within [0, 10] m/s, got {self.desired_speed_margin!r}")
+        object.__setattr__(self, "desired_speed_margin", float(self.desired_speed_margin))
         if not self.agg_sigma > 0:
             raise ValueError(f"agg_sigma must be > 0, got {self.agg_sigma!r}")
         prior = tuple(float(p) for p in self.intention_prior)
@@ -578,7 +587,7 @@ class TAE(nn.Module):
         res = raw[:, : cfg.future_steps * 2].reshape(-1, cfg.future_steps, 2) * (POS_SCALE_M / 10.0)
         t = torch.arange(1, cfg.future_steps + 1, dtype=raw.dtype, device=raw.device) * DT_S
         tau = self.headway_from_score(u)[:, 0]
-        decoded = v0[:, 0] + 5.0 * torch.tanh(raw[:, -2])
+        decoded = v0[:, 0] + cfg.desired_speed_margin + 5.0 * torch.tanh(raw[:, -2])
         v_desired = decoded if v_desired is None else torch.where(torch.isnan(v_desired), decoded, v_desired)
         relax = 0.5 + 4.5 * torch.sigmoid(raw[:, -1])
         lat = v0[:, 1:2] * t.view(1, -1)

@@ -111,6 +111,7 @@ def _cmd_train_generator(args: argparse.Namespace) -> int:
         "lane_dim": args.lane_dim,
         "variant": args.variant,
         "decoder_headway_input": args.decoder_headway_input,
+        "desired_speed_margin": args.desired_speed_margin,
     }
     meta = train_generator(
         args.data,
@@ -368,6 +369,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=False,
         help="let the decoder's layers also see the aggressiveness score, not only the rollout's headway (default "
         "off, as the bundled checkpoint; better prediction and DPGMM counts, a weaker aggressive knob in closed loop)",
+    )
+    tg.add_argument(
+        "--desired-speed-margin",
+        type=float,
+        default=0.0,
+        help="centre of the decoded desired speed above the present speed, m/s (default 0; the decoder moves it by "
+        "up to +-5). Followers held back by a leader keep it, so a shorter headway makes them close in",
     )
     tg.add_argument("--max-train-windows", type=int, default=None, help="use only the first N training windows")
     tg.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1), help="torch CPU threads")

@@ -86,3 +86,14 @@ def test_train_generator_picks_the_decoder(tmp_path, tiny_dataset, flag):
     model, meta = load_checkpoint(out)
     assert model.cfg.decoder_headway_input is (flag == "--decoder-headway-input")
     assert meta["config"]["decoder_headway_input"] is model.cfg.decoder_headway_input
+
+
+def test_train_generator_records_the_desired_speed_margin(tmp_path, tiny_dataset):
+    from generators.checkpoint import load_checkpoint
+
+    root, _ = tiny_dataset
+    out = tmp_path / "tae.safetensors"
+    args = ["train-generator", "--data", str(root), "--out", str(out), "--epochs", "1", "--diversity-epochs", "0"]
+    assert main([*args, "--max-train-windows", "64", "--threads", "1", "--quiet", "--desired-speed-margin", "2.5"]) == 0
+    model, meta = load_checkpoint(out)
+    assert model.cfg.desired_speed_margin == 2.5 == meta["config"]["desired_speed_margin"]

@@ -47,6 +47,7 @@ def _scene(rng: np.random.Generator, vehicles: int, lanes: int = 40, hist: int =
         (TAEConfig(actor_channels=16, lane_dim=8, feature_dim=64, decoder_hidden=48, decoder_context_dim=0), 6),
         (TAEConfig(decoder_headway_input=True), 9),  # the decoder that also sees the aggressiveness score
         (TAEConfig(decoder_headway_input=True, decoder_context_dim=0), 5),
+        (TAEConfig(desired_speed_margin=3.0), 7),  # desired speeds centred above the present speed
     ],
 )
 def test_cpu_twin_matches_torch(config, vehicles):

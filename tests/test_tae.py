@@ -50,6 +50,25 @@ def test_shapes_and_dtypes(batch):
     assert cands.shape == (32, 6, 30, 2)
 
 
+def test_desired_speed_margin_shifts_the_decoded_desired_speed_and_old_configs_keep_zero(batch):
+    b, prior = batch
+    model = _model(prior, desired_speed_margin=3.0)
+    assert TAEConfig.from_dict(model.cfg.to_dict()) == model.cfg
+    legacy = model.cfg.to_dict()
+    del legacy["desired_speed_margin"]  # as written by 0.2.0 and before
+    assert TAEConfig.from_dict(legacy).desired_speed_margin == 0.0
+    plain = _model(prior)
+    plain.load_state_dict(model.state_dict())  # same weights, no margin
+    with torch.no_grad():
+        out = model(b, decode=False)
+        args = (out["z_int"], out["u"], out["z_gauss"], out["x"], out["lead"]["v0"])
+        shifted = model.decoder_terms(*args)[2]
+        base = plain.decoder_terms(*args)[2]
+    torch.testing.assert_close(shifted - base, torch.full_like(base, 3.0))
+    with pytest.raises(ValueError, match="desired_speed_margin"):
+        TAEConfig(desired_speed_margin=-1.0)
+
+
 def test_decoder_can_see_the_aggressiveness_score_and_old_configs_keep_their_decoder(batch):
     b, prior = batch
     model = _model(prior, decoder_headway_input=True)
