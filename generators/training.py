@@ -7,8 +7,8 @@ intention with inverse-square-root class weights, squared error on the standardi
 feature extractor and G; (4) the smooth-L1 prediction loss over all 30 steps updates F, G and the decoder R;
 a share ``teacher_forcing`` of the labelled windows is decoded with the labels in place of the encoder's behavior
 latents, so the decoder learns what each intention and headway look like.
-In the diversity stage (the last
-``diversity_epochs``) the diversity loss of eq. (diversity_loss) over the six behavior-conditioned decodings is added
+In the diversity stage (``diversity_epochs`` epochs, the last ones unless ``polish_epochs`` follow it) the
+diversity loss of eq. (diversity_loss) over the six behavior-conditioned decodings is added
 to the prediction loss, and the mode classifier learns to pick the candidate closest to the ground truth. The
 most-likely decoding is the prediction, so the diversity loss holds it fixed (``diversity_detach_anchor``) and
 moves only the five edited behaviors, away from it and from each other; with ``diversity_remaining="prior"`` the
@@ -45,7 +45,9 @@ class TrainConfig:
         epochs: passes over the training split.
         batch_size: windows per mini-batch.
         lr_pred, lr_adv, lr_disc, lr_semi: Adam learning rates of the four phases.
-        diversity_epochs: final epochs that add the diversity loss and train the mode classifier.
+        diversity_epochs: epochs that add the diversity loss and train the mode classifier (the last ones, before
+            any ``polish_epochs``).
+        polish_epochs: final epochs after the diversity stage with the diversity loss off again (0 = none).
         diversity_weight: weight of the diversity loss; diversity_sigma: sigma_d of eq. (diversity_loss) (m^2).
         diversity_detach_anchor: hold the most-likely decoding fixed in the diversity loss (gradients flow into the
             five edited behaviors only).
@@ -65,6 +67,7 @@ class TrainConfig:
     lr_disc: float = 1e-5
     lr_semi: float = 5e-5
     diversity_epochs: int = 5
+    polish_epochs: int = 0
     diversity_weight: float = 1.0
     diversity_sigma: float = 100.0
     diversity_detach_anchor: bool = True
@@ -87,12 +90,22 @@ class TrainConfig:
             raise ValueError(f"teacher_forcing must be within [0, 1], got {self.teacher_forcing!r}")
         if not 0 <= self.diversity_epochs <= self.epochs:
             raise ValueError(f"diversity_epochs must be within [0, epochs={self.epochs}], got {self.diversity_epochs}")
+        if not (isinstance(self.polish_epochs, int) and 0 <= self.polish_epochs <= self.epochs - self.diversity_epochs):
+            raise ValueError(
+                f"polish_epochs must be within [0, epochs - diversity_epochs = {self.epochs - self.diversity_epochs}]"
+                f", got {self.polish_epochs!r}"
+            )
         if not (isinstance(self.lr_decay_epochs, int) and 0 <= self.lr_decay_epochs <= self.epochs):
             raise ValueError(f"lr_decay_epochs must be within [0, epochs={self.epochs}], got {self.lr_decay_epochs!r}")
         if self.diversity_remaining not in DIVERSITY_REMAINING:
             raise ValueError(
                 f"diversity_remaining must be one of {DIVERSITY_REMAINING}, got {self.diversity_remaining!r}"
             )
+
+    def in_diversity_stage(self, epoch: int) -> bool:
+        """Whether 0-based ``epoch`` belongs to the diversity stage."""
+        end = self.epochs - self.polish_epochs
+        return end - self.diversity_epochs <= epoch < end
 
     def lr_factor(self, epoch: int, step: int, steps: int) -> float:
         """Multiplier of every learning rate at mini-batch ``step`` of ``steps`` in 0-based ``epoch``: 1, then a
@@ -506,7 +519,7 @@ def train_generator(
     if steps < 1:
         raise ValueError(f"the training split has {n} windows, fewer than one batch of {bs}")
     for epoch in range(start_epoch, train_config.epochs):
-        diversity = epoch >= train_config.epochs - train_config.diversity_epochs
+        diversity = train_config.in_diversity_stage(epoch)
         order = torch.randperm(n, generator=trainer.generator)
         sums: dict[str, float] = {}
         bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{train_config.epochs}", disable=not progress, leave=False)

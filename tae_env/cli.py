@@ -102,6 +102,7 @@ def _cmd_train_generator(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         seed=args.seed,
         diversity_epochs=min(args.diversity_epochs, args.epochs),
+        polish_epochs=args.polish_epochs,
         diversity_weight=args.diversity_weight,
         diversity_remaining=args.diversity_remaining,
         lr_decay_epochs=min(args.lr_decay_epochs, args.epochs),
@@ -339,6 +340,12 @@ def build_parser() -> argparse.ArgumentParser:
     tg.add_argument("--out", required=True, help="checkpoint file to write (.safetensors)")
     tg.add_argument("--epochs", type=int, default=30, help="epochs (default 30, as the paper)")
     tg.add_argument("--diversity-epochs", type=int, default=5, help="final epochs with the diversity loss (default 5)")
+    tg.add_argument(
+        "--polish-epochs",
+        type=int,
+        default=0,
+        help="final epochs after the diversity stage with the diversity loss off again (default 0)",
+    )
     tg.add_argument("--batch-size", type=int, default=32, help="mini-batch size (default 32, as the paper)")
     tg.add_argument("--diversity-weight", type=float, default=1.0, help="weight of the diversity loss (default 1)")
     tg.add_argument(

@@ -138,6 +138,13 @@ def test_same_seed_same_weights(batch):
     assert not torch.equal(weights[0], weights[2])
 
 
+def test_diversity_stage_is_last_unless_polish_epochs_follow_it():
+    assert [TrainConfig(epochs=4, diversity_epochs=2).in_diversity_stage(e) for e in range(4)] == [0, 0, 1, 1]
+    polished = TrainConfig(epochs=5, diversity_epochs=2, polish_epochs=1)
+    assert [polished.in_diversity_stage(e) for e in range(5)] == [0, 0, 1, 1, 0]
+    assert not any(TrainConfig(epochs=3, diversity_epochs=0).in_diversity_stage(e) for e in range(3))
+
+
 def test_learning_rates_decay_on_a_cosine_over_the_last_epochs():
     cfg = TrainConfig(epochs=4, diversity_epochs=2, lr_decay_epochs=2)
     assert [cfg.lr_factor(e, 0, 10) for e in (0, 1)] == [1.0, 1.0]
@@ -155,6 +162,8 @@ def test_learning_rates_decay_on_a_cosine_over_the_last_epochs():
         ({"lr_decay_epochs": 5}, "lr_decay_epochs"),
         ({"lr_decay_epochs": -1}, "lr_decay_epochs"),
         ({"diversity_remaining": "sampled"}, "diversity_remaining"),
+        ({"polish_epochs": 3}, "polish_epochs"),  # 2 diversity + 3 polish > 4 epochs
+        ({"polish_epochs": -1}, "polish_epochs"),
     ],
 )
 def test_bad_schedule_settings_raise(kw, match):
