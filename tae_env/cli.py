@@ -103,6 +103,7 @@ def _cmd_train_generator(args: argparse.Namespace) -> int:
         seed=args.seed,
         diversity_epochs=min(args.diversity_epochs, args.epochs),
         polish_epochs=args.polish_epochs,
+        teacher_forcing=args.teacher_forcing,
         diversity_weight=args.diversity_weight,
         diversity_remaining=args.diversity_remaining,
         lr_decay_epochs=min(args.lr_decay_epochs, args.epochs),
@@ -360,6 +361,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=0,
         help="final epochs over which all learning rates decay to zero on a cosine (default 0: constant)",
+    )
+    tg.add_argument(
+        "--teacher-forcing",
+        type=float,
+        default=1.0,
+        help="share of labelled windows decoded with their labels instead of the encoder's behavior latents "
+        "(default 1; the rest teach the decoder to predict from what the encoder infers)",
     )
     tg.add_argument("--seed", type=int, default=0, help="seed of initialization, shuffling and prior samples")
     tg.add_argument(

@@ -88,12 +88,15 @@ def test_train_generator_picks_the_decoder(tmp_path, tiny_dataset, flag):
     assert meta["config"]["decoder_headway_input"] is model.cfg.decoder_headway_input
 
 
-def test_train_generator_records_the_desired_speed_margin(tmp_path, tiny_dataset):
+def test_train_generator_records_the_margin_teacher_forcing_and_polish(tmp_path, tiny_dataset):
     from generators.checkpoint import load_checkpoint
 
     root, _ = tiny_dataset
     out = tmp_path / "tae.safetensors"
     args = ["train-generator", "--data", str(root), "--out", str(out), "--epochs", "1", "--diversity-epochs", "0"]
-    assert main([*args, "--max-train-windows", "64", "--threads", "1", "--quiet", "--desired-speed-margin", "2.5"]) == 0
+    extra = ["--desired-speed-margin", "2.5", "--teacher-forcing", "0.5", "--epochs", "2", "--diversity-epochs", "1"]
+    extra += ["--polish-epochs", "1"]
+    assert main([*args, "--max-train-windows", "64", "--threads", "1", "--quiet", *extra]) == 0
     model, meta = load_checkpoint(out)
     assert model.cfg.desired_speed_margin == 2.5 == meta["config"]["desired_speed_margin"]
+    assert meta["train_config"]["teacher_forcing"] == 0.5 and meta["train_config"]["polish_epochs"] == 1
