@@ -61,10 +61,9 @@ class TAEConfig:
             the rollout through tau, so a driver's desired speed and response time can go with its headway (off by
             default, as in the bundled checkpoint: see the README on what it changes).
         desired_speed_margin: centre of the decoded desired speed above the present speed (m/s); the decoder
-            moves it by up to +-5 m/s. A follower's desired speed is hidden while its leader holds it back (the
-            rollout then follows the headway and the loss has no gradient for it), so it stays near this centre:
-            a positive margin lets a shorter headway make a follower close in, as drivers who are held back do
-            (0 in checkpoints of 0.2.0 and before).
+            moves it by up to +-5 m/s. Training moves it too: a follower that wants to go faster speeds up
+            whenever its headway is misjudged short, so the prediction loss pulls followers' desired speed to
+            their present one whatever the centre (0 in checkpoints of 0.2.0 and before; see the README).
         future_steps, history_steps: trajectory lengths at 10 Hz.
         agg_mu, agg_sigma: log-normal prior of the time headway (mean and std of ln tau, tau in s).
         intention_prior: class frequencies of keep, left, right (the categorical prior).

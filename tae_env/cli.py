@@ -390,7 +390,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.0,
         help="centre of the decoded desired speed above the present speed, m/s (default 0; the decoder moves it by "
-        "up to +-5). Followers held back by a leader keep it, so a shorter headway makes them close in",
+        "up to +-5)",
     )
     tg.add_argument("--max-train-windows", type=int, default=None, help="use only the first N training windows")
     tg.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1), help="torch CPU threads")
