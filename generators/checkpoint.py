@@ -42,8 +42,10 @@ def read_metadata(path: str | os.PathLike) -> dict:
     if not path.is_file():
         raise ValueError(f"TAE checkpoint {path} does not exist; train one with `tae-stress train-generator`")
     with open(path, "rb") as fh:
-        head = fh.read(8)
-    if head[:2] == b"\x80\x02" or head[:1] == b"\x80" or head[:2] == b"PK":
+        head = fh.read(9)
+    # safetensors: an 8-byte little-endian header length, then the JSON header; its first byte may be 0x80 too
+    looks_safetensors = len(head) == 9 and head[8:9] == b"{"
+    if not looks_safetensors and (head[:1] == b"\x80" or head[:2] == b"PK"):
         raise ValueError(
             f"{path} is a pickle / torch.save file; TAE checkpoints are safetensors and pickles are never loaded "
             "(they can run arbitrary code)"

@@ -196,6 +196,22 @@ def test_checkpoint_round_trip_is_exact(tmp_path, batch):
         assert torch.equal(model(b)["traj"], loaded(b)["traj"])
 
 
+def test_a_checkpoint_whose_header_length_starts_with_0x80_loads(tmp_path, batch):
+    # the first byte of a safetensors file is the low byte of its header length, so it is 0x80 for some metadata
+    b, prior = batch
+    model = _model(prior)
+    path = tmp_path / "tae.safetensors"
+    for pad in range(0, 400, 4):
+        save_checkpoint(model, path, {"note": "x" * pad})
+        if path.read_bytes()[:1] == b"\x80":
+            break
+    else:
+        pytest.fail("no padding gave a header length with low byte 0x80")
+    loaded, _ = load_checkpoint(path)
+    with torch.no_grad():
+        assert torch.equal(model(b)["traj"], loaded(b)["traj"])
+
+
 def test_bad_checkpoints_fail_clearly(tmp_path, batch):
     _, prior = batch
     model = _model(prior)
