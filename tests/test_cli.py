@@ -75,28 +75,28 @@ def test_every_help_page_renders(command, capsys):
     assert "usage: tae-stress" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("flag", ["--decoder-headway-input", "--no-decoder-headway-input"])
-def test_train_generator_picks_the_decoder(tmp_path, tiny_dataset, flag):
+def _train_tiny(tmp_path, tiny_dataset, *flags):
+    """Train on 64 windows of the tiny dataset with ``flags``; returns (model, metadata) of the checkpoint."""
     from generators.checkpoint import load_checkpoint
 
     root, _ = tiny_dataset
     out = tmp_path / "tae.safetensors"
-    args = ["train-generator", "--data", str(root), "--out", str(out), "--epochs", "1", "--diversity-epochs", "0"]
-    assert main([*args, "--max-train-windows", "64", "--threads", "1", "--quiet", flag]) == 0
-    model, meta = load_checkpoint(out)
+    args = ["train-generator", "--data", str(root), "--out", str(out), "--max-train-windows", "64"]
+    assert main([*args, "--threads", "1", "--quiet", *flags]) == 0
+    return load_checkpoint(out)
+
+
+@pytest.mark.parametrize("flag", ["--decoder-headway-input", "--no-decoder-headway-input"])
+def test_train_generator_picks_the_decoder(tmp_path, tiny_dataset, flag):
+    model, meta = _train_tiny(tmp_path, tiny_dataset, "--epochs", "1", "--diversity-epochs", "0", flag)
     assert model.cfg.decoder_headway_input is (flag == "--decoder-headway-input")
     assert meta["config"]["decoder_headway_input"] is model.cfg.decoder_headway_input
 
 
 def test_train_generator_records_the_margin_teacher_forcing_and_polish(tmp_path, tiny_dataset):
-    from generators.checkpoint import load_checkpoint
-
-    root, _ = tiny_dataset
-    out = tmp_path / "tae.safetensors"
-    args = ["train-generator", "--data", str(root), "--out", str(out), "--epochs", "1", "--diversity-epochs", "0"]
-    extra = ["--desired-speed-margin", "2.5", "--teacher-forcing", "0.5", "--epochs", "2", "--diversity-epochs", "1"]
-    extra += ["--polish-epochs", "1"]
-    assert main([*args, "--max-train-windows", "64", "--threads", "1", "--quiet", *extra]) == 0
-    model, meta = load_checkpoint(out)
+    schedule = ["--epochs", "2", "--diversity-epochs", "1", "--polish-epochs", "1"]
+    model, meta = _train_tiny(
+        tmp_path, tiny_dataset, *schedule, "--desired-speed-margin", "2.5", "--teacher-forcing", "0.5"
+    )
     assert model.cfg.desired_speed_margin == 2.5 == meta["config"]["desired_speed_margin"]
     assert meta["train_config"]["teacher_forcing"] == 0.5 and meta["train_config"]["polish_epochs"] == 1
