@@ -12,6 +12,7 @@ against those done), and the ego's risky (minimum distance < 0.5 m) and collisio
     python -m benchmarks.closed_loop sweep --episodes 100 --json benchmarks/results/closed_loop_sweep.json
     python -m benchmarks.closed_loop sweep --episodes 50 --intention left \
         --json benchmarks/results/closed_loop_sweep_left.json
+    python -m benchmarks.closed_loop realism --checkpoint my_tae.safetensors   # traffic of another TAE checkpoint
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from __future__ import annotations
 import argparse
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 import numpy as np
 from scipy import stats
@@ -26,6 +28,7 @@ from tqdm import tqdm
 
 from agents.evaluation import rate_text
 from benchmarks.report import header, publish
+from generators.model_store import checkpoint_identity
 
 IDM_EGO = "highway_env.vehicle.behavior.IDMVehicle"
 OFFSETS = (-3.0, -2.0, -1.0, 0.0, 0.5, 1.0, 1.5)
@@ -112,14 +115,19 @@ def prior_histogram(bins_s: np.ndarray, mu: float, sigma: float) -> np.ndarray:
     return p / p.sum()
 
 
+def _env_config(args: argparse.Namespace) -> dict:
+    """Env config of every episode: the TAE checkpoint if one was given (else the bundled one)."""
+    return {"checkpoint": args.checkpoint} if args.checkpoint else {}
+
+
 def realism(args: argparse.Namespace) -> dict:
     from tae_env.tae_policy import load_model
 
-    tasks = [(args.env, {"program": "sample"}, args.seed + i, {}) for i in range(args.episodes)]
+    tasks = [(args.env, {"program": "sample"}, args.seed + i, _env_config(args)) for i in range(args.episodes)]
     t0 = time.perf_counter()
     eps = _run_all(tasks, args.workers, "sample episodes")
     wall = time.perf_counter() - t0
-    model, _ = load_model(None)
+    model, _ = load_model(args.checkpoint)
     bins = np.asarray(eps[0]["headway_bins_s"])
     counts = np.sum([e["headway_counts"] for e in eps], axis=0).astype(float)
     realized = counts / counts.sum()
@@ -137,6 +145,7 @@ def realism(args: argparse.Namespace) -> dict:
         **header("closed_loop", None),
         "mode": "realism",
         "env": args.env,
+        "checkpoint": checkpoint_identity(args.checkpoint),
         "ego": IDM_EGO,
         "episodes": len(eps),
         "seeds": [args.seed, args.seed + args.episodes - 1],
@@ -181,7 +190,7 @@ def sweep(args: argparse.Namespace) -> dict:
     spec = {"program": "sweep"}
     if args.intention:
         spec["intention"] = args.intention
-    tasks = [(args.env, {**spec, "offset": off}, seed, {}) for off in offsets for seed in seeds]
+    tasks = [(args.env, {**spec, "offset": off}, seed, _env_config(args)) for off in offsets for seed in seeds]
     t0 = time.perf_counter()
     eps = _run_all(tasks, args.workers, "sweep episodes")
     wall = time.perf_counter() - t0
@@ -221,6 +230,7 @@ def sweep(args: argparse.Namespace) -> dict:
         "mode": "sweep",
         "intention": args.intention,
         "env": args.env,
+        "checkpoint": checkpoint_identity(args.checkpoint),
         "ego": IDM_EGO,
         "seeds": [args.seed, args.seed + args.episodes - 1],
         "wall_s": wall,
@@ -255,6 +265,7 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--seed", type=int, default=0, help="first seed")
         p.add_argument("--workers", type=int, default=2, help="worker processes")
         p.add_argument("--json", help="write the result here")
+        p.add_argument("--checkpoint", help="TAE checkpoint that drives the traffic (default: the bundled one)")
         if name == "sweep":
             p.add_argument("--offsets", type=float, nargs="+", default=list(OFFSETS))
             p.add_argument(
@@ -263,6 +274,8 @@ def main(argv: list[str] | None = None) -> int:
                 help="also force this intention on every TAE vehicle (commanded versus done lane changes)",
             )
     args = parser.parse_args(argv)
+    if args.checkpoint and not Path(args.checkpoint).is_file():
+        parser.error(f"--checkpoint {args.checkpoint}: no such file (give a TAE .safetensors checkpoint)")
     result = realism(args) if args.mode == "realism" else sweep(args)
     publish(result, args.json)
     return 0

@@ -145,3 +145,28 @@ def test_bench_throughput_cli_writes_json_with_its_command(tmp_path, capsys):
     assert result["benchmark"] == "throughput" and result["command"].startswith("tae-stress bench throughput ")
     assert result["settings"]["counts"] == [3] and all(r["steps_per_s_median"] > 0 for r in result["runs"])
     assert "| highway-fast-v0 | 20 |" in capsys.readouterr().out
+
+
+def test_closed_loop_benchmark_drives_traffic_with_the_given_checkpoint(tmp_path):
+    import json
+
+    from benchmarks import closed_loop
+    from generators.dataset import file_sha256
+    from generators.model_store import previous_checkpoint_path
+
+    older = previous_checkpoint_path("0.1.0")
+    out = tmp_path / "realism.json"
+    argv = ["realism", "--episodes", "1", "--workers", "1", "--checkpoint", str(older), "--json", str(out)]
+    assert closed_loop.main(argv) == 0
+    result = json.loads(out.read_text())
+    assert result["checkpoint"] == {"path": str(older), "sha256": file_sha256(older)}
+    assert closed_loop._ENV[1].model_metadata["package_version"] == "0.1.0"  # the env really loaded that file
+    assert result["episodes"] == 1 and 0.0 < result["tae_control_share"] <= 1.0
+
+
+def test_closed_loop_benchmark_names_a_missing_checkpoint(tmp_path, capsys):
+    from benchmarks import closed_loop
+
+    with pytest.raises(SystemExit):
+        closed_loop.main(["sweep", "--episodes", "1", "--checkpoint", str(tmp_path / "none.safetensors")])
+    assert "none.safetensors: no such file" in capsys.readouterr().err
