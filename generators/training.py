@@ -34,6 +34,7 @@ from torch.nn import functional as fnn
 from generators.tae import N_INTENTIONS, TAE, TAEConfig, leader_state
 
 DIVERSITY_REMAINING = ("encoded", "prior")
+DIVERSITY_AGENTS = ("all", "leader", "labelled")
 MODEL_KEYS = ("target_hist", "target_size", "nbr_hist", "nbr_mask", "nbr_size", "lane_nodes", "lane_rel", "lane_mask")
 
 
@@ -53,6 +54,8 @@ class TrainConfig:
             five edited behaviors only).
         diversity_remaining: remaining latent of the five edited behaviors in the diversity stage: "encoded" (the
             prediction modes) or "prior" (standard-Gaussian samples, as :func:`generation_latents`).
+        diversity_agents: windows whose six behaviors the diversity loss spreads: "all", "leader" (those with a
+            leader, where a headway edit can act) or "labelled" (those with a headway label: steady following).
         lr_decay_epochs: final epochs over which every learning rate decays to zero (cosine, per mini-batch);
             0 keeps them constant.
         teacher_forcing: share of labelled windows decoded with their labels instead of the encoder's behavior
@@ -72,6 +75,7 @@ class TrainConfig:
     diversity_sigma: float = 100.0
     diversity_detach_anchor: bool = True
     diversity_remaining: str = "encoded"
+    diversity_agents: str = "all"
     lr_decay_epochs: int = 0
     teacher_forcing: float = 1.0
     seed: int = 0
@@ -97,6 +101,8 @@ class TrainConfig:
             )
         if not (isinstance(self.lr_decay_epochs, int) and 0 <= self.lr_decay_epochs <= self.epochs):
             raise ValueError(f"lr_decay_epochs must be within [0, epochs={self.epochs}], got {self.lr_decay_epochs!r}")
+        if self.diversity_agents not in DIVERSITY_AGENTS:
+            raise ValueError(f"diversity_agents must be one of {DIVERSITY_AGENTS}, got {self.diversity_agents!r}")
         if self.diversity_remaining not in DIVERSITY_REMAINING:
             raise ValueError(
                 f"diversity_remaining must be one of {DIVERSITY_REMAINING}, got {self.diversity_remaining!r}"
@@ -215,9 +221,16 @@ def flat_latents(latents: dict[str, torch.Tensor]) -> torch.Tensor:
     return torch.cat([latents[k] for k in ("z_int", "u", "z_gauss") if k in latents], dim=-1)
 
 
-def diversity_loss(trajs: torch.Tensor, sigma_d: float, detach_anchor: bool = False) -> torch.Tensor:
+def diversity_loss(
+    trajs: torch.Tensor, sigma_d: float, detach_anchor: bool = False, agents: torch.Tensor | None = None
+) -> torch.Tensor:
     """Eq. (diversity_loss): mean over pairs i != j of exp(-D^2(x_i, x_j) / sigma_d); trajs [B, K, F, 2] (m).
-    With ``detach_anchor`` the first trajectory of each set is a constant: only the others move."""
+    With ``detach_anchor`` the first trajectory of each set is a constant: only the others move. ``agents`` [B]
+    (bool), if given, keeps only those sets (0 if none is kept)."""
+    if agents is not None:
+        if not bool(agents.any()):
+            return trajs.sum() * 0.0
+        trajs = trajs[agents]
     k = trajs.shape[1]
     if detach_anchor:
         trajs = torch.cat([trajs[:, :1].detach(), trajs[:, 1:]], dim=1)
@@ -334,7 +347,12 @@ class TAETrainer:
                 div_sets = torch.cat([cands[:, :1], decode_latent_sets(m, out, edited)], dim=1)
             else:
                 div_sets = cands
-            loss_div = diversity_loss(div_sets, cfg.diversity_sigma, cfg.diversity_detach_anchor)
+            agents = None
+            if cfg.diversity_agents == "leader":
+                agents = out["lead"]["has"].reshape(n).bool()
+            elif cfg.diversity_agents == "labelled":
+                agents = torch.isfinite(hw)
+            loss_div = diversity_loss(div_sets, cfg.diversity_sigma, cfg.diversity_detach_anchor, agents)
             scores = m.mode_scores(out["x"].detach(), cands.detach(), flat_latents(lat_sets).detach())
             best = (cands.detach() - fut.unsqueeze(1)).norm(dim=-1).mean(-1).argmin(-1)
             loss_cls = fnn.cross_entropy(scores, best)

@@ -106,6 +106,7 @@ def _cmd_train_generator(args: argparse.Namespace) -> int:
         teacher_forcing=args.teacher_forcing,
         diversity_weight=args.diversity_weight,
         diversity_remaining=args.diversity_remaining,
+        diversity_agents=args.diversity_agents,
         lr_decay_epochs=min(args.lr_decay_epochs, args.epochs),
     )
     overrides = {
@@ -355,6 +356,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="encoded",
         help="remaining latent of the five edited behaviors in the diversity loss: the encoded one (prediction "
         "modes) or prior samples (as generation draws them); default encoded",
+    )
+    tg.add_argument(
+        "--diversity-agents",
+        choices=["all", "leader", "labelled"],
+        default="all",
+        help="windows whose six behaviors the diversity loss spreads: all, those with a leader (where a headway "
+        "edit can act) or those with a headway label (steady following); default all",
     )
     tg.add_argument(
         "--lr-decay-epochs",

@@ -162,6 +162,7 @@ def test_learning_rates_decay_on_a_cosine_over_the_last_epochs():
         ({"lr_decay_epochs": 5}, "lr_decay_epochs"),
         ({"lr_decay_epochs": -1}, "lr_decay_epochs"),
         ({"diversity_remaining": "sampled"}, "diversity_remaining"),
+        ({"diversity_agents": "followers"}, "diversity_agents"),
         ({"polish_epochs": 3}, "polish_epochs"),  # 2 diversity + 3 polish > 4 epochs
         ({"polish_epochs": -1}, "polish_epochs"),
     ],
@@ -180,6 +181,17 @@ def test_diversity_loss_with_a_detached_anchor_moves_only_the_others():
     diversity_loss(free, 100.0).backward()
     assert bool((free.grad[:, 0].abs().sum((-1, -2)) > 0).all())
     assert float(diversity_loss(trajs, 100.0, True)) == pytest.approx(float(diversity_loss(trajs, 100.0)))
+
+
+def test_diversity_loss_spreads_only_the_kept_agents():
+    trajs = torch.randn(4, 6, 30, 2, requires_grad=True)
+    kept = torch.tensor([True, False, True, False])
+    diversity_loss(trajs, 100.0, agents=kept).backward()
+    assert torch.count_nonzero(trajs.grad[~kept]) == 0
+    assert bool((trajs.grad[kept].abs().sum((-1, -2)) > 0).all())
+    subset = float(diversity_loss(trajs[kept], 100.0))
+    assert float(diversity_loss(trajs, 100.0, agents=kept)) == pytest.approx(subset)
+    assert float(diversity_loss(trajs, 100.0, agents=torch.zeros(4, dtype=torch.bool))) == 0.0
 
 
 def test_checkpoint_round_trip_is_exact(tmp_path, batch):
