@@ -56,6 +56,8 @@ class TrainConfig:
             prediction modes) or "prior" (standard-Gaussian samples, as :func:`generation_latents`).
         diversity_agents: windows whose six behaviors the diversity loss spreads: "all", "leader" (those with a
             leader, where a headway edit can act) or "labelled" (those with a headway label: steady following).
+        diversity_decoder_only: the diversity loss moves the decoder only (the encoder's latents and context
+            feature enter it as constants); else it also moves the feature extractor and the encoder.
         lr_decay_epochs: final epochs over which every learning rate decays to zero (cosine, per mini-batch);
             0 keeps them constant.
         teacher_forcing: share of labelled windows decoded with their labels instead of the encoder's behavior
@@ -76,6 +78,7 @@ class TrainConfig:
     diversity_detach_anchor: bool = True
     diversity_remaining: str = "encoded"
     diversity_agents: str = "all"
+    diversity_decoder_only: bool = False
     lr_decay_epochs: int = 0
     teacher_forcing: float = 1.0
     seed: int = 0
@@ -339,12 +342,15 @@ class TAETrainer:
         loss_div = torch.zeros(())
         loss_cls = torch.zeros(())
         if diversity:
-            lat_sets = candidate_latents(m, out, self.generator)
-            cands = decode_latent_sets(m, out, lat_sets)
+            src = out
+            if cfg.diversity_decoder_only:  # the encoding is a constant here: the loss moves only the decoder
+                src = {**{k: v.detach() for k, v in out.items() if k != "lead"}, "lead": out["lead"]}
+            lat_sets = candidate_latents(m, src, self.generator)
+            cands = decode_latent_sets(m, src, lat_sets)
             if cfg.diversity_remaining == "prior" and not m.vanilla:
                 # the most-likely set is the same as in cands: decode only the five edited ones
-                edited = {k: v[:, 1:] for k, v in generation_latents(m, out, self.generator).items()}
-                div_sets = torch.cat([cands[:, :1], decode_latent_sets(m, out, edited)], dim=1)
+                edited = {k: v[:, 1:] for k, v in generation_latents(m, src, self.generator).items()}
+                div_sets = torch.cat([cands[:, :1], decode_latent_sets(m, src, edited)], dim=1)
             else:
                 div_sets = cands
             agents = None

@@ -107,6 +107,7 @@ def _cmd_train_generator(args: argparse.Namespace) -> int:
         diversity_weight=args.diversity_weight,
         diversity_remaining=args.diversity_remaining,
         diversity_agents=args.diversity_agents,
+        diversity_decoder_only=args.diversity_decoder_only,
         lr_decay_epochs=min(args.lr_decay_epochs, args.epochs),
     )
     overrides = {
@@ -363,6 +364,11 @@ def build_parser() -> argparse.ArgumentParser:
         default="all",
         help="windows whose six behaviors the diversity loss spreads: all, those with a leader (where a headway "
         "edit can act) or those with a headway label (steady following); default all",
+    )
+    tg.add_argument(
+        "--diversity-decoder-only",
+        action="store_true",
+        help="the diversity loss moves only the decoder, not the feature extractor and encoder (default: all)",
     )
     tg.add_argument(
         "--lr-decay-epochs",

@@ -102,8 +102,7 @@ def test_train_generator_records_the_margin_teacher_forcing_and_polish(tmp_path,
     assert meta["train_config"]["teacher_forcing"] == 0.5 and meta["train_config"]["polish_epochs"] == 1
 
 
-def test_train_generator_records_which_windows_the_diversity_loss_spreads(tmp_path, tiny_dataset):
-    _, meta = _train_tiny(
-        tmp_path, tiny_dataset, "--epochs", "1", "--diversity-epochs", "1", "--diversity-agents", "leader"
-    )
-    assert meta["train_config"]["diversity_agents"] == "leader"
+def test_train_generator_records_where_the_diversity_loss_acts(tmp_path, tiny_dataset):
+    flags = ["--epochs", "1", "--diversity-epochs", "1", "--diversity-agents", "leader", "--diversity-decoder-only"]
+    _, meta = _train_tiny(tmp_path, tiny_dataset, *flags)
+    assert meta["train_config"]["diversity_agents"] == "leader" and meta["train_config"]["diversity_decoder_only"]

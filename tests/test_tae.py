@@ -194,6 +194,23 @@ def test_diversity_loss_spreads_only_the_kept_agents():
     assert float(diversity_loss(trajs, 100.0, agents=torch.zeros(4, dtype=torch.bool))) == 0.0
 
 
+@pytest.mark.parametrize("decoder_only", [False, True])
+def test_decoder_only_diversity_moves_only_the_decoder(batch, decoder_only):
+    """One diversity-stage step with a huge against a zero diversity weight: the decoder always ends elsewhere;
+    the feature extractor and encoder only when the diversity loss may move them."""
+    b, prior = batch
+    ends = []
+    for weight in (0.0, 1000.0):
+        model = _model(prior)
+        cfg = TrainConfig(seed=0, diversity_weight=weight, diversity_decoder_only=decoder_only)
+        TAETrainer(model, cfg).step(b, diversity=True)
+        ends.append(model.state_dict())
+    moved = {k for k in ends[0] if not torch.equal(ends[0][k], ends[1][k])}
+    assert any(k.startswith("decoder.") for k in moved)
+    encoding = {k for k in moved if k.startswith(("features.", "enc_"))}
+    assert (not encoding) if decoder_only else encoding
+
+
 def test_checkpoint_round_trip_is_exact(tmp_path, batch):
     b, prior = batch
     model = _model(prior)
