@@ -17,11 +17,11 @@ import numpy as np
 import scipy.linalg.cython_blas  # noqa: F401 - the BLAS numba's products call, loaded now so thread limits see it
 import torch
 
-from generators.tae import DT_S, LEADER_LATERAL_M, NO_LEADER_GAP_M, POS_SCALE_M, SPEED_SCALE_MPS, TAE
+from generators.tae import DT_S, LEADER_LATERAL_M, NO_LEADER_GAP_M, POS_SCALE_M, SPEED_SCALE_MPS, SUBSTEP_S, TAE
 
 GROUP_NORM_EPS = 1e-5
-#: Car-following rollout constants of :func:`generators.tae.car_following_rollout` (its defaults).
-MIN_GAP_M, SUBSTEP_S = 7.0, 0.3
+#: Car-following rollout constant of :func:`generators.tae.car_following_rollout` (its default).
+MIN_GAP_M = 7.0
 
 #: Compiled with IEEE semantics for NaN and inf (the kernels use both) but free to reorder sums, so that loops
 #: over channels vectorize. The kernels hold the GIL: a model's scratch buffers are shared by its calls, so two
@@ -407,6 +407,7 @@ def _decode(
     res_scale,
     n_sub,
     speed_margin,
+    braking_relax,
 ):  # pragma: no cover - compiled
     """Behavior latents, decoder layers and the car-following rollout -> (plans [B, F, 2] in the frame of
     ``origin`` [B, 2] (m), desired speeds [B] (m/s), finite [B] bool); see :meth:`CpuTAE.decode`."""
@@ -443,6 +444,7 @@ def _decode(
         v_desired[b] = vd
         relax = np.float32(0.5) + np.float32(4.5) / (np.float32(1.0) + np.exp(-raw[b, 2 * f + 1]))
         relax = max(np.float64(relax), h)
+        brake_relax = min(relax, braking_relax) if braking_relax > 0 else relax
         tau = np.float64(np.exp(np.float32(mu) + np.float32(sigma) * u[b]))
         v = max(np.float64(lead[b, 3]), 0.0)
         gap = np.float64(lead[b, 0])
@@ -450,7 +452,8 @@ def _decode(
         x = 0.0
         coarse[0] = 0.0
         for i in range(n_sub):
-            acc = (min(np.float64(vd), max(gap, MIN_GAP_M) / tau) - v) / relax
+            dv = min(np.float64(vd), max(gap, MIN_GAP_M) / tau) - v
+            acc = dv / (relax if dv > 0 else brake_relax)
             limit = 3.0 if acc > 0 else 8.0  # soft limits: 3 tanh(a / 3) accelerating, 8 tanh(a / 8) braking
             acc = limit * np.tanh(acc / limit)
             v_next = max(v + acc * h, 0.0)
@@ -650,6 +653,7 @@ class CpuTAE:
         self.mu, self.sigma = float(cfg.agg_mu), float(cfg.agg_sigma)
         self.n_sub = int(round(cfg.future_steps * DT_S / SUBSTEP_S))
         self.speed_margin = float(cfg.desired_speed_margin)
+        self.braking_relax = float(cfg.braking_relax_s)
         self._buffers: dict[tuple[int, int], tuple[np.ndarray, ...]] = {}
 
     def _cnn(self, v: int, h: int) -> tuple:
@@ -776,4 +780,5 @@ class CpuTAE:
             POS_SCALE_M / 10.0,
             self.n_sub,
             self.speed_margin,
+            self.braking_relax,
         )

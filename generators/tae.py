@@ -38,6 +38,7 @@ N_INTENTIONS = 3
 POS_SCALE_M = 50.0
 SPEED_SCALE_MPS = 30.0
 DT_S = 0.1
+SUBSTEP_S = 0.3  # s, integration step of the car-following rollout
 VARIANTS = ("tae", "vanilla")
 #: A neighbour counts as the leader if it is ahead and within this lateral distance (m) at the present frame.
 LEADER_LATERAL_M = 1.8
@@ -64,6 +65,9 @@ class TAEConfig:
             moves it by up to +-5 m/s. Training moves it too: a follower that wants to go faster speeds up
             whenever its headway is misjudged short, so the prediction loss pulls followers' desired speed to
             their present one whatever the centre (0 in checkpoints of 0.2.0 and before; see the README).
+        braking_relax_s: longest relaxation time (s) of the rollout when the follower slows down, so a driver
+            brakes promptly for a closing gap however slowly it speeds up; 0 = the decoded relaxation time either
+            way (as in checkpoints of 0.2.0 and before). Otherwise at least one rollout substep (0.3 s).
         future_steps, history_steps: trajectory lengths at 10 Hz.
         agg_mu, agg_sigma: log-normal prior of the time headway (mean and std of ln tau, tau in s).
         intention_prior: class frequencies of keep, left, right (the categorical prior).
@@ -79,6 +83,7 @@ class TAEConfig:
     decoder_context_dim: int = 16
     decoder_headway_input: bool = False
     desired_speed_margin: float = 0.0
+    braking_relax_s: float = 0.0
     future_steps: int = 30
     history_steps: int = 20
     agg_mu: float = 1.0
@@ -107,6 +112,10 @@ class TAEConfig:
         if not (isinstance(self.desired_speed_margin, int | float) and 0.0 <= self.desired_speed_margin <= 10.0):
             raise ValueError(f"desired_speed_margin must be within [0, 10] m/s, got {self.desired_speed_margin!r}")
         object.__setattr__(self, "desired_speed_margin", float(self.desired_speed_margin))
+        brake = self.braking_relax_s
+        if not (isinstance(brake, int | float) and (brake == 0 or SUBSTEP_S <= brake <= 5.0)):
+            raise ValueError(f"braking_relax_s must be 0 (off) or within [{SUBSTEP_S}, 5] s, got {brake!r}")
+        object.__setattr__(self, "braking_relax_s", float(brake))
         if not self.agg_sigma > 0:
             raise ValueError(f"agg_sigma must be > 0, got {self.agg_sigma!r}")
         prior = tuple(float(p) for p in self.intention_prior)
@@ -378,23 +387,27 @@ def car_following_rollout(
     relax_s: torch.Tensor,
     steps: int,
     min_gap_m: float = 7.0,
-    substep_s: float = 0.3,
+    substep_s: float = SUBSTEP_S,
+    braking_relax_s: float = 0.0,
 ) -> torch.Tensor:
     """Longitudinal positions [B, steps] (m from now, every 0.1 s) of a follower under an optimal-velocity law.
 
     The follower relaxes within ``relax_s`` seconds toward ``min(v_desired, gap / tau)`` (with ``gap`` the
     front-to-front distance, floored at ``min_gap_m``), the speed at which its time headway would be ``tau`` (s):
     steady following has exactly the headway of the aggressiveness latent, and a shorter ``tau`` never gives less
-    progress. The leader keeps its speed. Integrated with ``substep_s`` steps (semi-implicit in v, exact positions
+    progress. Slowing down, it relaxes within at most ``braking_relax_s`` seconds (0 = ``relax_s`` either way).
+    The leader keeps its speed. Integrated with ``substep_s`` steps (semi-implicit in v, exact positions
     for piecewise-constant acceleration) and sampled at 0.1 s by linear interpolation. Inputs are [B]; differentiable.
     """
     horizon = steps * DT_S
     n_sub = int(round(horizon / substep_s))
     h = horizon / n_sub
     relax = relax_s.clamp(min=h)
+    brake_relax = relax.clamp(max=braking_relax_s) if braking_relax_s > 0 else relax
     if not torch.is_grad_enabled() and not torch.jit.is_tracing():  # inference: the same law in numpy, faster on CPU
+        arrays = (v_now, gap_now, lead_speed, tau, v_desired, relax, brake_relax)
         out = _car_following_numpy(
-            *(a.detach().cpu().numpy().astype(np.float64) for a in (v_now, gap_now, lead_speed, tau, v_desired, relax)),
+            *(a.detach().cpu().numpy().astype(np.float64) for a in arrays),
             steps,
             n_sub,
             h,
@@ -407,7 +420,8 @@ def car_following_rollout(
     xs = [x]
     for _ in range(n_sub):
         v_opt = torch.minimum(v_desired, gap.clamp(min=min_gap_m) / tau)
-        acc = (v_opt - v) / relax
+        dv = v_opt - v
+        acc = dv / torch.where(dv > 0, relax, brake_relax)
         acc = torch.where(acc > 0, 3.0 * torch.tanh(acc / 3.0), 8.0 * torch.tanh(acc / 8.0))  # soft limits, m/s^2
         v_next = (v + acc * h).clamp(min=0.0)
         step = 0.5 * (v + v_next) * h
@@ -429,6 +443,7 @@ def _car_following_numpy(
     tau: np.ndarray,
     v_desired: np.ndarray,
     relax: np.ndarray,
+    brake_relax: np.ndarray,
     steps: int,
     n_sub: int,
     h: float,
@@ -440,7 +455,8 @@ def _car_following_numpy(
     x = coarse[:, 0]
     lead_step = lead_speed * h
     for i in range(n_sub):
-        acc = (np.minimum(v_desired, np.maximum(gap, min_gap_m) / tau) - v) / relax
+        dv = np.minimum(v_desired, np.maximum(gap, min_gap_m) / tau) - v
+        acc = dv / np.where(dv > 0, relax, brake_relax)
         limit = np.where(acc > 0, 3.0, 8.0)  # soft limits: 3 tanh(a / 3) accelerating, 8 tanh(a / 8) braking
         acc = limit * np.tanh(acc / limit)
         v_next = np.maximum(v + acc * h, 0.0)
@@ -561,7 +577,16 @@ class TAE(nn.Module):
             return v0.unsqueeze(1) * t.view(1, -1, 1) + res, v0[:, 0]
         terms = terms or self.decoder_terms
         res, tau, v_desired, relax, lat = terms(latents["z_int"], latents["u"], latents["z_gauss"], x, v0, v_desired)
-        long = car_following_rollout(v0[:, 0], lead["gap"], lead["speed"], tau, v_desired, relax, cfg.future_steps)
+        long = car_following_rollout(
+            v0[:, 0],
+            lead["gap"],
+            lead["speed"],
+            tau,
+            v_desired,
+            relax,
+            cfg.future_steps,
+            braking_relax_s=cfg.braking_relax_s,
+        )
         return torch.stack([long, lat], dim=-1) + res, v_desired
 
     def decoder_terms(

@@ -116,6 +116,7 @@ def _cmd_train_generator(args: argparse.Namespace) -> int:
         "variant": args.variant,
         "decoder_headway_input": args.decoder_headway_input,
         "desired_speed_margin": args.desired_speed_margin,
+        "braking_relax_s": args.braking_relax,
     }
     meta = train_generator(
         args.data,
@@ -405,6 +406,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="centre of the decoded desired speed above the present speed, m/s (default 0; the decoder moves it by "
         "up to +-5)",
+    )
+    tg.add_argument(
+        "--braking-relax",
+        type=float,
+        default=0.0,
+        help="longest relaxation time of the car-following rollout when slowing down, s (default 0: the decoded "
+        "one either way; else 0.3 to 5)",
     )
     tg.add_argument("--max-train-windows", type=int, default=None, help="use only the first N training windows")
     tg.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1), help="torch CPU threads")

@@ -96,9 +96,18 @@ def test_train_generator_picks_the_decoder(tmp_path, tiny_dataset, flag):
 def test_train_generator_records_the_margin_teacher_forcing_and_polish(tmp_path, tiny_dataset):
     schedule = ["--epochs", "2", "--diversity-epochs", "1", "--polish-epochs", "1"]
     model, meta = _train_tiny(
-        tmp_path, tiny_dataset, *schedule, "--desired-speed-margin", "2.5", "--teacher-forcing", "0.5"
+        tmp_path,
+        tiny_dataset,
+        *schedule,
+        "--desired-speed-margin",
+        "2.5",
+        "--teacher-forcing",
+        "0.5",
+        "--braking-relax",
+        "0.9",
     )
     assert model.cfg.desired_speed_margin == 2.5 == meta["config"]["desired_speed_margin"]
+    assert model.cfg.braking_relax_s == 0.9 == meta["config"]["braking_relax_s"]
     assert meta["train_config"]["teacher_forcing"] == 0.5 and meta["train_config"]["polish_epochs"] == 1
 
 

@@ -69,6 +69,16 @@ def test_desired_speed_margin_shifts_the_decoded_desired_speed_and_old_configs_k
         TAEConfig(desired_speed_margin=-1.0)
 
 
+@pytest.mark.parametrize("value", [0.1, -1.0, 6.0, "1"])
+def test_braking_relaxation_is_validated_and_old_configs_keep_it_off(value):
+    legacy = TAEConfig(braking_relax_s=0.8).to_dict()
+    assert TAEConfig.from_dict(legacy).braking_relax_s == 0.8
+    del legacy["braking_relax_s"]  # as written by 0.2.0 and before
+    assert TAEConfig.from_dict(legacy).braking_relax_s == 0.0
+    with pytest.raises(ValueError, match="braking_relax_s"):
+        TAEConfig(braking_relax_s=value)
+
+
 def test_decoder_can_see_the_aggressiveness_score_and_old_configs_keep_their_decoder(batch):
     b, prior = batch
     model = _model(prior, decoder_headway_input=True)

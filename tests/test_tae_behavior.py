@@ -40,6 +40,30 @@ def test_shorter_headway_never_gives_less_progress():
         assert bool((a >= b - 1e-4).all())
 
 
+def test_braking_relaxation_caps_only_slowing_down_and_both_rollout_paths_agree():
+    rng = np.random.default_rng(3)
+    n = 300
+    v = torch.tensor(rng.uniform(5, 30, n))
+    gap = torch.tensor(rng.uniform(8, 120, n))
+    lead = torch.tensor(rng.uniform(0, 30, n))
+    tau = torch.tensor(rng.uniform(0.6, 4, n))
+    vd = v + torch.tensor(rng.uniform(-3, 5, n))
+    relax = torch.tensor(rng.uniform(0.5, 5, n))
+    ends = {}
+    for brake in (0.0, 0.6):
+        with torch.no_grad():  # the numpy path
+            fast = car_following_rollout(v, gap, lead, tau, vd, relax, 30, braking_relax_s=brake)
+        slow = car_following_rollout(v, gap, lead, tau, vd, relax.requires_grad_(True), 30, braking_relax_s=brake)
+        torch.testing.assert_close(fast, slow.detach(), rtol=1e-6, atol=1e-6)
+        ends[brake] = fast[:, -1]
+    speeding_up = torch.minimum(vd, gap.clamp(min=7.0) / tau) > v + 1.0  # and the leader is far: never brakes
+    far = gap > 3 * tau * v
+    same = speeding_up & far
+    assert bool(same.any()) and torch.equal(ends[0.0][same], ends[0.6][same])
+    slowing = (torch.minimum(vd, gap.clamp(min=7.0) / tau) < v - 1.0) & (relax > 1.0)
+    assert bool(slowing.any()) and bool((ends[0.6][slowing] < ends[0.0][slowing] - 0.05).all())
+
+
 def test_leader_state_finds_the_leader(scene):
     w = cut_windows(scene, 0)
     b = {k: torch.from_numpy(v) for k, v in w.items()}
