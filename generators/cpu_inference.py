@@ -17,16 +17,7 @@ import numpy as np
 import scipy.linalg.cython_blas  # noqa: F401 - the BLAS numba's products call, loaded now so thread limits see it
 import torch
 
-from generators.tae import (
-    DT_S,
-    LEADER_LATERAL_M,
-    NO_LEADER_GAP_M,
-    POS_SCALE_M,
-    SAFE_ROOM_M,
-    SPEED_SCALE_MPS,
-    SUBSTEP_S,
-    TAE,
-)
+from generators.tae import DT_S, LEADER_LATERAL_M, NO_LEADER_GAP_M, POS_SCALE_M, SPEED_SCALE_MPS, SUBSTEP_S, TAE
 
 GROUP_NORM_EPS = 1e-5
 #: Car-following rollout constant of :func:`generators.tae.car_following_rollout` (its default).
@@ -417,7 +408,6 @@ def _decode(
     n_sub,
     speed_margin,
     braking_relax,
-    safe_braking,
 ):  # pragma: no cover - compiled
     """Behavior latents, decoder layers and the car-following rollout -> (plans [B, F, 2] in the frame of
     ``origin`` [B, 2] (m), desired speeds [B] (m/s), finite [B] bool); see :meth:`CpuTAE.decode`."""
@@ -464,9 +454,6 @@ def _decode(
         for i in range(n_sub):
             dv = min(np.float64(vd), max(gap, MIN_GAP_M) / tau) - v
             acc = dv / (relax if dv > 0 else brake_relax)
-            if safe_braking:
-                closing = max(v - np.float64(lead[b, 1]), 0.0)
-                acc = min(acc, -(closing * closing) / (2.0 * max(gap - MIN_GAP_M, SAFE_ROOM_M)))
             limit = 3.0 if acc > 0 else 8.0  # soft limits: 3 tanh(a / 3) accelerating, 8 tanh(a / 8) braking
             acc = limit * np.tanh(acc / limit)
             v_next = max(v + acc * h, 0.0)
@@ -667,7 +654,6 @@ class CpuTAE:
         self.n_sub = int(round(cfg.future_steps * DT_S / SUBSTEP_S))
         self.speed_margin = float(cfg.desired_speed_margin)
         self.braking_relax = float(cfg.braking_relax_s)
-        self.safe_braking = bool(cfg.safe_braking)
         self._buffers: dict[tuple[int, int], tuple[np.ndarray, ...]] = {}
 
     def _cnn(self, v: int, h: int) -> tuple:
@@ -795,5 +781,4 @@ class CpuTAE:
             self.n_sub,
             self.speed_margin,
             self.braking_relax,
-            self.safe_braking,
         )

@@ -39,7 +39,6 @@ POS_SCALE_M = 50.0
 SPEED_SCALE_MPS = 30.0
 DT_S = 0.1
 SUBSTEP_S = 0.3  # s, integration step of the car-following rollout
-SAFE_ROOM_M = 0.5  # m, least room ahead the rollout's safe braking divides by
 VARIANTS = ("tae", "vanilla")
 #: A neighbour counts as the leader if it is ahead and within this lateral distance (m) at the present frame.
 LEADER_LATERAL_M = 1.8
@@ -69,9 +68,6 @@ class TAEConfig:
         braking_relax_s: longest relaxation time (s) of the rollout when the follower slows down, so a driver
             brakes promptly for a closing gap however slowly it speeds up; 0 = the decoded relaxation time either
             way (as in checkpoints of 0.2.0 and before). Otherwise at least one rollout substep (0.3 s).
-        safe_braking: the rollout brakes at least as hard as it takes to stop closing in on the leader before the
-            minimum gap (closing speed^2 / (2 * room)), as a driver does when the gap runs out; off in checkpoints
-            of 0.2.0 and before.
         future_steps, history_steps: trajectory lengths at 10 Hz.
         agg_mu, agg_sigma: log-normal prior of the time headway (mean and std of ln tau, tau in s).
         intention_prior: class frequencies of keep, left, right (the categorical prior).
@@ -88,7 +84,6 @@ class TAEConfig:
     decoder_headway_input: bool = False
     desired_speed_margin: float = 0.0
     braking_relax_s: float = 0.0
-    safe_braking: bool = False
     future_steps: int = 30
     history_steps: int = 20
     agg_mu: float = 1.0
@@ -121,8 +116,6 @@ class TAEConfig:
         if not (isinstance(brake, int | float) and (brake == 0 or SUBSTEP_S <= brake <= 5.0)):
             raise ValueError(f"braking_relax_s must be 0 (off) or within [{SUBSTEP_S}, 5] s, got {brake!r}")
         object.__setattr__(self, "braking_relax_s", float(brake))
-        if not isinstance(self.safe_braking, bool):
-            raise ValueError(f"safe_braking must be true or false, got {self.safe_braking!r}")
         if not self.agg_sigma > 0:
             raise ValueError(f"agg_sigma must be > 0, got {self.agg_sigma!r}")
         prior = tuple(float(p) for p in self.intention_prior)
@@ -396,7 +389,6 @@ def car_following_rollout(
     min_gap_m: float = 7.0,
     substep_s: float = SUBSTEP_S,
     braking_relax_s: float = 0.0,
-    safe_braking: bool = False,
 ) -> torch.Tensor:
     """Longitudinal positions [B, steps] (m from now, every 0.1 s) of a follower under an optimal-velocity law.
 
@@ -404,8 +396,6 @@ def car_following_rollout(
     front-to-front distance, floored at ``min_gap_m``), the speed at which its time headway would be ``tau`` (s):
     steady following has exactly the headway of the aggressiveness latent, and a shorter ``tau`` never gives less
     progress. Slowing down, it relaxes within at most ``braking_relax_s`` seconds (0 = ``relax_s`` either way).
-    With ``safe_braking`` it also brakes at least ``closing^2 / (2 * room)`` (m/s^2), the constant deceleration that
-    ends its closing in on the leader at ``min_gap_m`` (room = gap - min_gap_m, floored at ``SAFE_ROOM_M``).
     The leader keeps its speed. Integrated with ``substep_s`` steps (semi-implicit in v, exact positions
     for piecewise-constant acceleration) and sampled at 0.1 s by linear interpolation. Inputs are [B]; differentiable.
     """
@@ -422,7 +412,6 @@ def car_following_rollout(
             n_sub,
             h,
             min_gap_m,
-            safe_braking,
         )
         return torch.as_tensor(out, dtype=v_now.dtype, device=v_now.device)
     v = v_now.clamp(min=0.0)
@@ -433,9 +422,6 @@ def car_following_rollout(
         v_opt = torch.minimum(v_desired, gap.clamp(min=min_gap_m) / tau)
         dv = v_opt - v
         acc = dv / torch.where(dv > 0, relax, brake_relax)
-        if safe_braking:
-            closing = (v - lead_speed).clamp(min=0.0)
-            acc = torch.minimum(acc, -closing.square() / (2.0 * (gap - min_gap_m).clamp(min=SAFE_ROOM_M)))
         acc = torch.where(acc > 0, 3.0 * torch.tanh(acc / 3.0), 8.0 * torch.tanh(acc / 8.0))  # soft limits, m/s^2
         v_next = (v + acc * h).clamp(min=0.0)
         step = 0.5 * (v + v_next) * h
@@ -462,7 +448,6 @@ def _car_following_numpy(
     n_sub: int,
     h: float,
     min_gap_m: float,
-    safe_braking: bool = False,
 ) -> np.ndarray:
     """Numpy twin of :func:`car_following_rollout`'s loop (same law and integration) -> [B, steps]."""
     v = np.maximum(v_now, 0.0)
@@ -472,9 +457,6 @@ def _car_following_numpy(
     for i in range(n_sub):
         dv = np.minimum(v_desired, np.maximum(gap, min_gap_m) / tau) - v
         acc = dv / np.where(dv > 0, relax, brake_relax)
-        if safe_braking:
-            closing = np.maximum(v - lead_speed, 0.0)
-            acc = np.minimum(acc, -(closing**2) / (2.0 * np.maximum(gap - min_gap_m, SAFE_ROOM_M)))
         limit = np.where(acc > 0, 3.0, 8.0)  # soft limits: 3 tanh(a / 3) accelerating, 8 tanh(a / 8) braking
         acc = limit * np.tanh(acc / limit)
         v_next = np.maximum(v + acc * h, 0.0)
@@ -604,7 +586,6 @@ class TAE(nn.Module):
             relax,
             cfg.future_steps,
             braking_relax_s=cfg.braking_relax_s,
-            safe_braking=cfg.safe_braking,
         )
         return torch.stack([long, lat], dim=-1) + res, v_desired
 

@@ -64,24 +64,6 @@ def test_braking_relaxation_caps_only_slowing_down_and_both_rollout_paths_agree(
     assert bool(slowing.any()) and bool((ends[0.6][slowing] < ends[0.0][slowing] - 0.05).all())
 
 
-def test_safe_braking_stops_closing_in_before_the_minimum_gap():
-    """A sluggish follower (5 s relaxation) 40 m behind a leader 15 m/s slower: without safe braking it runs into
-    the minimum gap of 7 m; with it, it ends its closing in before; both rollout paths agree."""
-    v, lead = torch.tensor([30.0, 25.0]), torch.tensor([15.0, 20.0])
-    gap, tau, vd, relax = torch.tensor([40.0, 40.0]), torch.tensor([1.0, 1.0]), v.clone(), torch.tensor([5.0, 5.0])
-    t = torch.arange(1, 31) * 0.1
-    gaps = {}
-    for safe in (False, True):
-        with torch.no_grad():
-            x = car_following_rollout(v, gap, lead, tau, vd, relax, 30, safe_braking=safe)
-        grad_path = car_following_rollout(v, gap, lead, tau, vd, relax.requires_grad_(True), 30, safe_braking=safe)
-        torch.testing.assert_close(x, grad_path.detach(), rtol=1e-5, atol=1e-5)
-        gaps[safe] = gap.unsqueeze(1) + lead.unsqueeze(1) * t - x
-    assert float(gaps[False][0].min()) < 7.0
-    assert float(gaps[True].min()) > 7.0 - 0.5
-    assert float(gaps[True][1].min()) > float(gaps[False][1].min())
-
-
 def test_leader_state_finds_the_leader(scene):
     w = cut_windows(scene, 0)
     b = {k: torch.from_numpy(v) for k, v in w.items()}
