@@ -408,7 +408,6 @@ def _decode(
     n_sub,
     speed_margin,
     braking_relax,
-    brake_leader_only,
 ):  # pragma: no cover - compiled
     """Behavior latents, decoder layers and the car-following rollout -> (plans [B, F, 2] in the frame of
     ``origin`` [B, 2] (m), desired speeds [B] (m/s), finite [B] bool); see :meth:`CpuTAE.decode`."""
@@ -453,10 +452,8 @@ def _decode(
         x = 0.0
         coarse[0] = 0.0
         for i in range(n_sub):
-            v_gap = max(gap, MIN_GAP_M) / tau
-            dv = min(np.float64(vd), v_gap) - v
-            prompt = dv <= 0 and (v_gap < np.float64(vd) or not brake_leader_only)
-            acc = dv / (brake_relax if prompt else relax)
+            dv = min(np.float64(vd), max(gap, MIN_GAP_M) / tau) - v
+            acc = dv / (relax if dv > 0 else brake_relax)
             limit = 3.0 if acc > 0 else 8.0  # soft limits: 3 tanh(a / 3) accelerating, 8 tanh(a / 8) braking
             acc = limit * np.tanh(acc / limit)
             v_next = max(v + acc * h, 0.0)
@@ -657,7 +654,6 @@ class CpuTAE:
         self.n_sub = int(round(cfg.future_steps * DT_S / SUBSTEP_S))
         self.speed_margin = float(cfg.desired_speed_margin)
         self.braking_relax = float(cfg.braking_relax_s)
-        self.brake_leader_only = bool(cfg.braking_relax_leader_only)
         self._buffers: dict[tuple[int, int], tuple[np.ndarray, ...]] = {}
 
     def _cnn(self, v: int, h: int) -> tuple:
@@ -785,5 +781,4 @@ class CpuTAE:
             self.n_sub,
             self.speed_margin,
             self.braking_relax,
-            self.brake_leader_only,
         )

@@ -68,8 +68,6 @@ class TAEConfig:
         braking_relax_s: longest relaxation time (s) of the rollout when the follower slows down, so a driver
             brakes promptly for a closing gap however slowly it speeds up; 0 = the decoded relaxation time either
             way (as in checkpoints of 0.2.0 and before). Otherwise at least one rollout substep (0.3 s).
-        braking_relax_leader_only: apply ``braking_relax_s`` only when the follower slows down for its leader
-            (gap / tau below both its speed and its desired speed), not when it slows toward its desired speed.
         future_steps, history_steps: trajectory lengths at 10 Hz.
         agg_mu, agg_sigma: log-normal prior of the time headway (mean and std of ln tau, tau in s).
         intention_prior: class frequencies of keep, left, right (the categorical prior).
@@ -86,7 +84,6 @@ class TAEConfig:
     decoder_headway_input: bool = False
     desired_speed_margin: float = 0.0
     braking_relax_s: float = 0.0
-    braking_relax_leader_only: bool = False
     future_steps: int = 30
     history_steps: int = 20
     agg_mu: float = 1.0
@@ -119,8 +116,6 @@ class TAEConfig:
         if not (isinstance(brake, int | float) and (brake == 0 or SUBSTEP_S <= brake <= 5.0)):
             raise ValueError(f"braking_relax_s must be 0 (off) or within [{SUBSTEP_S}, 5] s, got {brake!r}")
         object.__setattr__(self, "braking_relax_s", float(brake))
-        if not isinstance(self.braking_relax_leader_only, bool):
-            raise ValueError(f"braking_relax_leader_only must be true or false, got {self.braking_relax_leader_only!r}")
         if not self.agg_sigma > 0:
             raise ValueError(f"agg_sigma must be > 0, got {self.agg_sigma!r}")
         prior = tuple(float(p) for p in self.intention_prior)
@@ -394,15 +389,13 @@ def car_following_rollout(
     min_gap_m: float = 7.0,
     substep_s: float = SUBSTEP_S,
     braking_relax_s: float = 0.0,
-    braking_relax_leader_only: bool = False,
 ) -> torch.Tensor:
     """Longitudinal positions [B, steps] (m from now, every 0.1 s) of a follower under an optimal-velocity law.
 
     The follower relaxes within ``relax_s`` seconds toward ``min(v_desired, gap / tau)`` (with ``gap`` the
     front-to-front distance, floored at ``min_gap_m``), the speed at which its time headway would be ``tau`` (s):
     steady following has exactly the headway of the aggressiveness latent, and a shorter ``tau`` never gives less
-    progress. Slowing down, it relaxes within at most ``braking_relax_s`` seconds (0 = ``relax_s`` either way);
-    with ``braking_relax_leader_only`` only where ``gap / tau`` is below ``v_desired`` (it slows for its leader).
+    progress. Slowing down, it relaxes within at most ``braking_relax_s`` seconds (0 = ``relax_s`` either way).
     The leader keeps its speed. Integrated with ``substep_s`` steps (semi-implicit in v, exact positions
     for piecewise-constant acceleration) and sampled at 0.1 s by linear interpolation. Inputs are [B]; differentiable.
     """
@@ -419,7 +412,6 @@ def car_following_rollout(
             n_sub,
             h,
             min_gap_m,
-            braking_relax_leader_only,
         )
         return torch.as_tensor(out, dtype=v_now.dtype, device=v_now.device)
     v = v_now.clamp(min=0.0)
@@ -427,11 +419,9 @@ def car_following_rollout(
     x = torch.zeros_like(v_now)
     xs = [x]
     for _ in range(n_sub):
-        v_gap = gap.clamp(min=min_gap_m) / tau
-        v_opt = torch.minimum(v_desired, v_gap)
+        v_opt = torch.minimum(v_desired, gap.clamp(min=min_gap_m) / tau)
         dv = v_opt - v
-        prompt = (dv <= 0) & (v_gap < v_desired) if braking_relax_leader_only else dv <= 0
-        acc = dv / torch.where(prompt, brake_relax, relax)
+        acc = dv / torch.where(dv > 0, relax, brake_relax)
         acc = torch.where(acc > 0, 3.0 * torch.tanh(acc / 3.0), 8.0 * torch.tanh(acc / 8.0))  # soft limits, m/s^2
         v_next = (v + acc * h).clamp(min=0.0)
         step = 0.5 * (v + v_next) * h
@@ -458,7 +448,6 @@ def _car_following_numpy(
     n_sub: int,
     h: float,
     min_gap_m: float,
-    leader_only: bool = False,
 ) -> np.ndarray:
     """Numpy twin of :func:`car_following_rollout`'s loop (same law and integration) -> [B, steps]."""
     v = np.maximum(v_now, 0.0)
@@ -466,10 +455,8 @@ def _car_following_numpy(
     x = coarse[:, 0]
     lead_step = lead_speed * h
     for i in range(n_sub):
-        v_gap = np.maximum(gap, min_gap_m) / tau
-        dv = np.minimum(v_desired, v_gap) - v
-        prompt = (dv <= 0) & (v_gap < v_desired) if leader_only else dv <= 0
-        acc = dv / np.where(prompt, brake_relax, relax)
+        dv = np.minimum(v_desired, np.maximum(gap, min_gap_m) / tau) - v
+        acc = dv / np.where(dv > 0, relax, brake_relax)
         limit = np.where(acc > 0, 3.0, 8.0)  # soft limits: 3 tanh(a / 3) accelerating, 8 tanh(a / 8) braking
         acc = limit * np.tanh(acc / limit)
         v_next = np.maximum(v + acc * h, 0.0)
@@ -599,7 +586,6 @@ class TAE(nn.Module):
             relax,
             cfg.future_steps,
             braking_relax_s=cfg.braking_relax_s,
-            braking_relax_leader_only=cfg.braking_relax_leader_only,
         )
         return torch.stack([long, lat], dim=-1) + res, v_desired
 

@@ -117,7 +117,6 @@ def _cmd_train_generator(args: argparse.Namespace) -> int:
         "decoder_headway_input": args.decoder_headway_input,
         "desired_speed_margin": args.desired_speed_margin,
         "braking_relax_s": args.braking_relax,
-        "braking_relax_leader_only": args.braking_relax_leader_only,
     }
     meta = train_generator(
         args.data,
@@ -414,11 +413,6 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="longest relaxation time of the car-following rollout when slowing down, s (default 0: the decoded "
         "one either way; else 0.3 to 5)",
-    )
-    tg.add_argument(
-        "--braking-relax-leader-only",
-        action="store_true",
-        help="apply --braking-relax only when slowing down for the leader, not toward the desired speed",
     )
     tg.add_argument("--max-train-windows", type=int, default=None, help="use only the first N training windows")
     tg.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1), help="torch CPU threads")

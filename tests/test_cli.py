@@ -108,12 +108,10 @@ def test_train_generator_records_the_margin_teacher_forcing_and_polish(tmp_path,
     )
     assert model.cfg.desired_speed_margin == 2.5 == meta["config"]["desired_speed_margin"]
     assert model.cfg.braking_relax_s == 0.9 == meta["config"]["braking_relax_s"]
-    assert model.cfg.braking_relax_leader_only is False
     assert meta["train_config"]["teacher_forcing"] == 0.5 and meta["train_config"]["polish_epochs"] == 1
 
 
 def test_train_generator_records_where_the_diversity_loss_acts(tmp_path, tiny_dataset):
     flags = ["--epochs", "1", "--diversity-epochs", "1", "--diversity-agents", "leader", "--diversity-decoder-only"]
-    model, meta = _train_tiny(tmp_path, tiny_dataset, *flags, "--braking-relax", "1", "--braking-relax-leader-only")
+    _, meta = _train_tiny(tmp_path, tiny_dataset, *flags)
     assert meta["train_config"]["diversity_agents"] == "leader" and meta["train_config"]["diversity_decoder_only"]
-    assert model.cfg.braking_relax_leader_only is True and meta["config"]["braking_relax_leader_only"] is True

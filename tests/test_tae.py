@@ -77,9 +77,6 @@ def test_braking_relaxation_is_validated_and_old_configs_keep_it_off(value):
     assert TAEConfig.from_dict(legacy).braking_relax_s == 0.0
     with pytest.raises(ValueError, match="braking_relax_s"):
         TAEConfig(braking_relax_s=value)
-    assert TAEConfig.from_dict(legacy).braking_relax_leader_only is False
-    with pytest.raises(ValueError, match="braking_relax_leader_only"):
-        TAEConfig(braking_relax_leader_only=1)
 
 
 def test_decoder_can_see_the_aggressiveness_score_and_old_configs_keep_their_decoder(batch):

@@ -62,19 +62,6 @@ def test_braking_relaxation_caps_only_slowing_down_and_both_rollout_paths_agree(
     assert bool(same.any()) and torch.equal(ends[0.0][same], ends[0.6][same])
     slowing = (torch.minimum(vd, gap.clamp(min=7.0) / tau) < v - 1.0) & (relax > 1.0)
     assert bool(slowing.any()) and bool((ends[0.6][slowing] < ends[0.0][slowing] - 0.05).all())
-    # leader only: slowing toward the desired speed (leader far away) keeps the decoded relaxation time
-    with torch.no_grad():
-        only = car_following_rollout(
-            v, gap, lead, tau, vd, relax, 30, braking_relax_s=0.6, braking_relax_leader_only=True
-        )
-    grad_path = car_following_rollout(
-        v, gap, lead, tau, vd, relax.requires_grad_(True), 30, braking_relax_s=0.6, braking_relax_leader_only=True
-    )
-    torch.testing.assert_close(only, grad_path.detach(), rtol=1e-6, atol=1e-6)
-    toward_desired = (vd < v - 1.0) & (gap > 3 * tau * v) & (relax > 1.0)
-    assert bool(toward_desired.any()) and torch.equal(only[toward_desired, -1], ends[0.0][toward_desired])
-    for_leader = (gap.clamp(min=7.0) / tau < torch.minimum(vd, v) - 1.0) & (relax > 1.0)
-    assert bool(for_leader.any()) and bool((only[for_leader, -1] < ends[0.0][for_leader] - 0.05).all())
 
 
 def test_leader_state_finds_the_leader(scene):
