@@ -355,7 +355,7 @@ class TAETrainer:
                 div_sets = cands
             agents = None
             if cfg.diversity_agents == "leader":
-                agents = out["lead"]["has"].reshape(n).bool()
+                agents = out["lead"]["has"]  # [B] bool
             elif cfg.diversity_agents == "labelled":
                 agents = torch.isfinite(hw)
             loss_div = diversity_loss(div_sets, cfg.diversity_sigma, cfg.diversity_detach_anchor, agents)
