@@ -408,6 +408,7 @@ def _decode(
     n_sub,
     speed_margin,
     braking_relax,
+    urgency_power,
 ):  # pragma: no cover - compiled
     """Behavior latents, decoder layers and the car-following rollout -> (plans [B, F, 2] in the frame of
     ``origin`` [B, 2] (m), desired speeds [B] (m/s), finite [B] bool); see :meth:`CpuTAE.decode`."""
@@ -452,8 +453,14 @@ def _decode(
         x = 0.0
         coarse[0] = 0.0
         for i in range(n_sub):
-            dv = min(np.float64(vd), max(gap, MIN_GAP_M) / tau) - v
-            acc = dv / (relax if dv > 0 else brake_relax)
+            v_opt = min(np.float64(vd), max(gap, MIN_GAP_M) / tau)
+            dv = v_opt - v
+            if dv > 0:
+                acc = dv / relax
+            elif urgency_power > 0:
+                acc = dv / max(brake_relax * min(max(v_opt / max(v, 1e-3), 0.0), 1.0) ** urgency_power, h)
+            else:
+                acc = dv / brake_relax
             limit = 3.0 if acc > 0 else 8.0  # soft limits: 3 tanh(a / 3) accelerating, 8 tanh(a / 8) braking
             acc = limit * np.tanh(acc / limit)
             v_next = max(v + acc * h, 0.0)
@@ -654,6 +661,7 @@ class CpuTAE:
         self.n_sub = int(round(cfg.future_steps * DT_S / SUBSTEP_S))
         self.speed_margin = float(cfg.desired_speed_margin)
         self.braking_relax = float(cfg.braking_relax_s)
+        self.urgency_power = float(cfg.braking_urgency_power)
         self._buffers: dict[tuple[int, int], tuple[np.ndarray, ...]] = {}
 
     def _cnn(self, v: int, h: int) -> tuple:
@@ -781,4 +789,5 @@ class CpuTAE:
             self.n_sub,
             self.speed_margin,
             self.braking_relax,
+            self.urgency_power,
         )

@@ -68,6 +68,10 @@ class TAEConfig:
         braking_relax_s: longest relaxation time (s) of the rollout when the follower slows down, so a driver
             brakes promptly for a closing gap however slowly it speeds up; 0 = the decoded relaxation time either
             way (as in checkpoints of 0.2.0 and before). Otherwise at least one rollout substep (0.3 s).
+        braking_urgency_power: slowing down, the rollout's relaxation time is multiplied by
+            ``(v_target / v) ** p``, so a driver brakes gently when a little too fast and promptly when far too
+            fast for its gap (the intelligent driver model's (s*/s)^2 in spirit); 0 = off (as in checkpoints of
+            0.2.0 and before), else within (0, 4].
         future_steps, history_steps: trajectory lengths at 10 Hz.
         agg_mu, agg_sigma: log-normal prior of the time headway (mean and std of ln tau, tau in s).
         intention_prior: class frequencies of keep, left, right (the categorical prior).
@@ -84,6 +88,7 @@ class TAEConfig:
     decoder_headway_input: bool = False
     desired_speed_margin: float = 0.0
     braking_relax_s: float = 0.0
+    braking_urgency_power: float = 0.0
     future_steps: int = 30
     history_steps: int = 20
     agg_mu: float = 1.0
@@ -116,6 +121,10 @@ class TAEConfig:
         if not (isinstance(brake, int | float) and (brake == 0 or SUBSTEP_S <= brake <= 5.0)):
             raise ValueError(f"braking_relax_s must be 0 (off) or within [{SUBSTEP_S}, 5] s, got {brake!r}")
         object.__setattr__(self, "braking_relax_s", float(brake))
+        power = self.braking_urgency_power
+        if not (isinstance(power, int | float) and 0.0 <= power <= 4.0):
+            raise ValueError(f"braking_urgency_power must be 0 (off) or within (0, 4], got {power!r}")
+        object.__setattr__(self, "braking_urgency_power", float(power))
         if not self.agg_sigma > 0:
             raise ValueError(f"agg_sigma must be > 0, got {self.agg_sigma!r}")
         prior = tuple(float(p) for p in self.intention_prior)
@@ -389,6 +398,7 @@ def car_following_rollout(
     min_gap_m: float = 7.0,
     substep_s: float = SUBSTEP_S,
     braking_relax_s: float = 0.0,
+    braking_urgency_power: float = 0.0,
 ) -> torch.Tensor:
     """Longitudinal positions [B, steps] (m from now, every 0.1 s) of a follower under an optimal-velocity law.
 
@@ -412,6 +422,7 @@ def car_following_rollout(
             n_sub,
             h,
             min_gap_m,
+            braking_urgency_power,
         )
         return torch.as_tensor(out, dtype=v_now.dtype, device=v_now.device)
     v = v_now.clamp(min=0.0)
@@ -421,7 +432,11 @@ def car_following_rollout(
     for _ in range(n_sub):
         v_opt = torch.minimum(v_desired, gap.clamp(min=min_gap_m) / tau)
         dv = v_opt - v
-        acc = dv / torch.where(dv > 0, relax, brake_relax)
+        if braking_urgency_power > 0:
+            ratio = (v_opt / v.clamp(min=1e-3)).clamp(min=0.0, max=1.0)
+            acc = dv / torch.where(dv > 0, relax, (brake_relax * ratio**braking_urgency_power).clamp(min=h))
+        else:
+            acc = dv / torch.where(dv > 0, relax, brake_relax)
         acc = torch.where(acc > 0, 3.0 * torch.tanh(acc / 3.0), 8.0 * torch.tanh(acc / 8.0))  # soft limits, m/s^2
         v_next = (v + acc * h).clamp(min=0.0)
         step = 0.5 * (v + v_next) * h
@@ -448,6 +463,7 @@ def _car_following_numpy(
     n_sub: int,
     h: float,
     min_gap_m: float,
+    urgency_power: float = 0.0,
 ) -> np.ndarray:
     """Numpy twin of :func:`car_following_rollout`'s loop (same law and integration) -> [B, steps]."""
     v = np.maximum(v_now, 0.0)
@@ -455,8 +471,12 @@ def _car_following_numpy(
     x = coarse[:, 0]
     lead_step = lead_speed * h
     for i in range(n_sub):
-        dv = np.minimum(v_desired, np.maximum(gap, min_gap_m) / tau) - v
-        acc = dv / np.where(dv > 0, relax, brake_relax)
+        v_opt = np.minimum(v_desired, np.maximum(gap, min_gap_m) / tau)
+        dv = v_opt - v
+        braking = brake_relax
+        if urgency_power > 0:
+            braking = np.maximum(brake_relax * np.clip(v_opt / np.maximum(v, 1e-3), 0.0, 1.0) ** urgency_power, h)
+        acc = dv / np.where(dv > 0, relax, braking)
         limit = np.where(acc > 0, 3.0, 8.0)  # soft limits: 3 tanh(a / 3) accelerating, 8 tanh(a / 8) braking
         acc = limit * np.tanh(acc / limit)
         v_next = np.maximum(v + acc * h, 0.0)
@@ -586,6 +606,7 @@ class TAE(nn.Module):
             relax,
             cfg.future_steps,
             braking_relax_s=cfg.braking_relax_s,
+            braking_urgency_power=cfg.braking_urgency_power,
         )
         return torch.stack([long, lat], dim=-1) + res, v_desired
 

@@ -117,6 +117,7 @@ def _cmd_train_generator(args: argparse.Namespace) -> int:
         "decoder_headway_input": args.decoder_headway_input,
         "desired_speed_margin": args.desired_speed_margin,
         "braking_relax_s": args.braking_relax,
+        "braking_urgency_power": args.braking_urgency,
     }
     meta = train_generator(
         args.data,
@@ -413,6 +414,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="longest relaxation time of the car-following rollout when slowing down, s (default 0: the decoded "
         "one either way; else 0.3 to 5)",
+    )
+    tg.add_argument(
+        "--braking-urgency",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="slowing down, the rollout's relaxation time is multiplied by (target speed / speed)^P: gentle when a "
+        "little too fast, prompt when far too fast for the gap (default 0: off; else up to 4)",
     )
     tg.add_argument("--max-train-windows", type=int, default=None, help="use only the first N training windows")
     tg.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1), help="torch CPU threads")

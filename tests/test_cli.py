@@ -105,9 +105,12 @@ def test_train_generator_records_the_margin_teacher_forcing_and_polish(tmp_path,
         "0.5",
         "--braking-relax",
         "0.9",
+        "--braking-urgency",
+        "2",
     )
     assert model.cfg.desired_speed_margin == 2.5 == meta["config"]["desired_speed_margin"]
     assert model.cfg.braking_relax_s == 0.9 == meta["config"]["braking_relax_s"]
+    assert model.cfg.braking_urgency_power == 2.0 == meta["config"]["braking_urgency_power"]
     assert meta["train_config"]["teacher_forcing"] == 0.5 and meta["train_config"]["polish_epochs"] == 1
 
 

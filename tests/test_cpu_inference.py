@@ -49,6 +49,7 @@ def _scene(rng: np.random.Generator, vehicles: int, lanes: int = 40, hist: int =
         (TAEConfig(decoder_headway_input=True, decoder_context_dim=0), 5),
         (TAEConfig(desired_speed_margin=3.0), 7),  # desired speeds centred above the present speed
         (TAEConfig(braking_relax_s=0.6), 8),  # prompt braking in the rollout
+        (TAEConfig(braking_urgency_power=2.0), 8),  # braking that grows with how far too fast a driver is
     ],
 )
 def test_cpu_twin_matches_torch(config, vehicles):

@@ -79,6 +79,16 @@ def test_braking_relaxation_is_validated_and_old_configs_keep_it_off(value):
         TAEConfig(braking_relax_s=value)
 
 
+@pytest.mark.parametrize("value", [-0.5, 4.5, "2"])
+def test_braking_urgency_is_validated_and_old_configs_keep_it_off(value):
+    legacy = TAEConfig(braking_urgency_power=2).to_dict()
+    assert TAEConfig.from_dict(legacy).braking_urgency_power == 2.0
+    del legacy["braking_urgency_power"]  # as written by 0.2.0 and before
+    assert TAEConfig.from_dict(legacy).braking_urgency_power == 0.0
+    with pytest.raises(ValueError, match="braking_urgency_power"):
+        TAEConfig(braking_urgency_power=value)
+
+
 def test_decoder_can_see_the_aggressiveness_score_and_old_configs_keep_their_decoder(batch):
     b, prior = batch
     model = _model(prior, decoder_headway_input=True)

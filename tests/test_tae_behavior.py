@@ -64,6 +64,27 @@ def test_braking_relaxation_caps_only_slowing_down_and_both_rollout_paths_agree(
     assert bool(slowing.any()) and bool((ends[0.6][slowing] < ends[0.0][slowing] - 0.05).all())
 
 
+def test_braking_urgency_brakes_harder_only_when_far_too_fast_and_both_rollout_paths_agree():
+    n = 4
+    v = torch.full((n,), 25.0, dtype=torch.float64)
+    tau = torch.full((n,), 1.5, dtype=torch.float64)
+    lead = torch.full((n,), 20.0, dtype=torch.float64)
+    gap = torch.tensor([36.0, 30.0, 20.0, 200.0], dtype=torch.float64)  # a little, far, very far too close; free
+    vd = torch.tensor([30.0, 30.0, 30.0, 30.0], dtype=torch.float64)
+    relax = torch.full((n,), 3.0, dtype=torch.float64)
+    ends = {}
+    for power in (0.0, 2.0):
+        with torch.no_grad():  # the numpy path
+            fast = car_following_rollout(v, gap, lead, tau, vd, relax, 30, braking_urgency_power=power)
+        slow = car_following_rollout(v, gap, lead, tau, vd, relax, 30, braking_urgency_power=power)
+        torch.testing.assert_close(fast, slow, rtol=1e-6, atol=1e-6)
+        ends[power] = fast[:, -1]
+    gain = ends[0.0] - ends[2.0]  # how much less the urgent driver travels in 3 s (m)
+    assert gain[3] == 0.0  # speeding up: unchanged
+    assert 0.0 < gain[0] < gain[1] < gain[2]  # the further inside its gap, the harder it brakes
+    assert gain[2] > 3.0
+
+
 def test_leader_state_finds_the_leader(scene):
     w = cut_windows(scene, 0)
     b = {k: torch.from_numpy(v) for k, v in w.items()}
