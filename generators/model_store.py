@@ -6,9 +6,9 @@ from importlib import resources
 from pathlib import Path
 
 DEFAULT_CHECKPOINT = "data/tae_default.safetensors"
-# the default checkpoint of package 0.1.0, kept so that results stored with it can be rerun
-# (``config={"checkpoint": str(previous_checkpoint_path("0.1.0"))}``)
-PREVIOUS_CHECKPOINTS = {"0.1.0": "data/tae_0.1.0.safetensors"}
+# the default checkpoints of earlier packages, kept so that results stored with them can be rerun
+# (``config={"checkpoint": str(previous_checkpoint_path("0.2.0"))}``)
+PREVIOUS_CHECKPOINTS = {"0.1.0": "data/tae_0.1.0.safetensors", "0.2.0": "data/tae_0.2.0.safetensors"}
 
 
 def default_checkpoint_path() -> Path:

@@ -16,7 +16,7 @@ The command line lives in :mod:`tae_env.cli` (``tae-stress --help``).
 
 from gymnasium.envs.registration import register, registry
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 #: Registered env ids and their entry points.
 ENV_IDS = {

@@ -1077,6 +1077,8 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
       the rear vehicle (before: the first of the pair's rows).
       Package 0.2.0 bundles a retrained TAE (sha256 ``db6be3c1...``), so its traffic differs from 0.1.0's; results
       of 0.1.0 are rerun with ``config={"checkpoint": str(generators.model_store.previous_checkpoint_path("0.1.0"))}``.
+      Package 0.3.0 bundles a TAE retrained with braking urgency in its rollout (sha256 ``37563401...``); results of
+      0.2.0 are rerun with ``previous_checkpoint_path("0.2.0")`` in the same way.
     """
 
     SCENARIO = "highway"
@@ -1097,7 +1099,7 @@ class TAEStressMergeEnv(_TAEStress, MergeEnv):
 
     ## Version History
     * v0: initial version; the ``cpu`` inference backend by default, the rear vehicle's fault in offset
-      collisions without drift and package 0.2.0's retrained TAE, as for TAE-Stress-v0.
+      collisions without drift and the retrained TAEs of packages 0.2.0 and 0.3.0, as for TAE-Stress-v0.
     """
 
     SCENARIO = "merge"
