@@ -60,7 +60,7 @@ class TAEConfig:
         decoder_context_dim: size of the projection of x the decoder also sees (0 = latents only).
         decoder_headway_input: the decoder's fully-connected layers also see the aggressiveness score u, not only
             the rollout through tau, so a driver's desired speed and response time can go with its headway (off by
-            default, as in the bundled checkpoint: see the README on what it changes).
+            default, as in checkpoints of 0.2.0 and before; package 0.3.0's bundled checkpoint has it on).
         desired_speed_margin: centre of the decoded desired speed above the present speed (m/s); the decoder
             moves it by up to +-5 m/s. Training moves it too: a follower that wants to go faster speeds up
             whenever its headway is misjudged short, so the prediction loss pulls followers' desired speed to

@@ -339,7 +339,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="train TAE on a dataset (Algorithm 1 of the paper)",
         description="Train TAE: adversarial, discrimination, semi-supervised and prediction phases per mini-batch "
         "with the paper's learning rates, then a diversity stage. Writes a safetensors checkpoint with JSON "
-        "metadata; the training state is saved every epoch so --resume continues an interrupted run exactly.",
+        "metadata; the training state is saved every epoch so --resume continues an interrupted run exactly. "
+        "The bundled checkpoint's recipe: --epochs 8 --diversity-epochs 2 --lr-decay-epochs 2 --seed 0 --threads 1 "
+        "--decoder-headway-input --desired-speed-margin 5 --teacher-forcing 0.5 --braking-urgency 1 "
+        "--diversity-weight 0.03 --diversity-agents labelled (on `data synth --scenes 40 --seed 0 --scenario mixed`).",
     )
     tg.add_argument("--data", required=True, help="dataset directory (from `tae-stress data synth` or `data import`)")
     tg.add_argument("--out", required=True, help="checkpoint file to write (.safetensors)")
@@ -399,7 +402,7 @@ def build_parser() -> argparse.ArgumentParser:
         action=argparse.BooleanOptionalAction,
         default=False,
         help="let the decoder's layers also see the aggressiveness score, not only the rollout's headway (default "
-        "off, as the bundled checkpoint; better prediction and DPGMM counts, a weaker aggressive knob in closed loop)",
+        "off; the bundled checkpoint's recipe turns it on, see the README)",
     )
     tg.add_argument(
         "--desired-speed-margin",
