@@ -432,11 +432,11 @@ def car_following_rollout(
     for _ in range(n_sub):
         v_opt = torch.minimum(v_desired, gap.clamp(min=min_gap_m) / tau)
         dv = v_opt - v
+        braking = brake_relax
         if braking_urgency_power > 0:
             ratio = (v_opt / v.clamp(min=1e-3)).clamp(min=0.0, max=1.0)
-            acc = dv / torch.where(dv > 0, relax, (brake_relax * ratio**braking_urgency_power).clamp(min=h))
-        else:
-            acc = dv / torch.where(dv > 0, relax, brake_relax)
+            braking = (brake_relax * ratio**braking_urgency_power).clamp(min=h)
+        acc = dv / torch.where(dv > 0, relax, braking)
         acc = torch.where(acc > 0, 3.0 * torch.tanh(acc / 3.0), 8.0 * torch.tanh(acc / 8.0))  # soft limits, m/s^2
         v_next = (v + acc * h).clamp(min=0.0)
         step = 0.5 * (v + v_next) * h

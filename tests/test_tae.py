@@ -69,24 +69,18 @@ def test_desired_speed_margin_shifts_the_decoded_desired_speed_and_old_configs_k
         TAEConfig(desired_speed_margin=-1.0)
 
 
-@pytest.mark.parametrize("value", [0.1, -1.0, 6.0, "1"])
-def test_braking_relaxation_is_validated_and_old_configs_keep_it_off(value):
-    legacy = TAEConfig(braking_relax_s=0.8).to_dict()
-    assert TAEConfig.from_dict(legacy).braking_relax_s == 0.8
-    del legacy["braking_relax_s"]  # as written by 0.2.0 and before
-    assert TAEConfig.from_dict(legacy).braking_relax_s == 0.0
-    with pytest.raises(ValueError, match="braking_relax_s"):
-        TAEConfig(braking_relax_s=value)
-
-
-@pytest.mark.parametrize("value", [-0.5, 4.5, "2"])
-def test_braking_urgency_is_validated_and_old_configs_keep_it_off(value):
-    legacy = TAEConfig(braking_urgency_power=2).to_dict()
-    assert TAEConfig.from_dict(legacy).braking_urgency_power == 2.0
-    del legacy["braking_urgency_power"]  # as written by 0.2.0 and before
-    assert TAEConfig.from_dict(legacy).braking_urgency_power == 0.0
-    with pytest.raises(ValueError, match="braking_urgency_power"):
-        TAEConfig(braking_urgency_power=value)
+@pytest.mark.parametrize(
+    ("field", "kept", "bad"),
+    [("braking_relax_s", 0.8, v) for v in (0.1, -1.0, 6.0, "1")]
+    + [("braking_urgency_power", 2, v) for v in (-0.5, 4.5, "2")],
+)
+def test_braking_options_are_validated_and_old_configs_keep_them_off(field, kept, bad):
+    legacy = TAEConfig(**{field: kept}).to_dict()
+    assert TAEConfig.from_dict(legacy).to_dict()[field] == float(kept)
+    del legacy[field]  # as written by 0.2.0 and before
+    assert TAEConfig.from_dict(legacy).to_dict()[field] == 0.0
+    with pytest.raises(ValueError, match=field):
+        TAEConfig(**{field: bad})
 
 
 def test_decoder_can_see_the_aggressiveness_score_and_old_configs_keep_their_decoder(batch):
