@@ -103,7 +103,7 @@ def env_case(env_id: str, seed: int, backend: str) -> dict[str, Any]:
 
 def sweep_case() -> dict[str, Any]:
     """A small sweep (IDM ego, 2 seeds, offsets 0 and +1.5, the intention switch): ``sweep.json`` without its
-    ``run`` block and the machine, and ``sweep.csv``."""
+    ``run`` block, the machine and the checkpoint's path, and ``sweep.csv``."""
     from benchmarks.sweep import SweepConfig, run_sweep
 
     config = SweepConfig(
@@ -120,6 +120,7 @@ def sweep_case() -> dict[str, Any]:
         csv_text = (Path(tmp) / "sweep.csv").read_text()
     result.pop("run")
     result["header"].pop("machine")
+    result["header"]["checkpoint"].pop("path", None)  # where the checkout lies; the sha256 pins the checkpoint
     parts = {k: digest(v) for k, v in result.items()}
     return {
         "parts": parts,
