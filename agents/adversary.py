@@ -24,7 +24,6 @@ import argparse
 import dataclasses
 import importlib.metadata
 import json
-import math
 import platform
 import shlex
 import sys
@@ -273,17 +272,6 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def _finite(value: Any) -> Any:
-    """``value`` with non-finite floats replaced by None (JSON-safe), recursively."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite(v) for v in value]
-    return value
-
-
 def episode_counts(log: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Counts over env episode summaries (:data:`COUNTED`) and their mean realism cost and aggressiveness."""
     n = len(log)
@@ -374,7 +362,7 @@ def train_adversary(config: AdversaryTrainConfig, *, command: str | None = None)
         "command": command,
         "result": result,
     }
-    atomic_write_json(out / CONFIG_NAME, _finite(record))
+    atomic_write_json(out / CONFIG_NAME, record)
     vec.close()
     return result
 

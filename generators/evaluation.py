@@ -26,6 +26,7 @@ from scipy import stats
 from sklearn.decomposition import PCA
 from sklearn.mixture import BayesianGaussianMixture
 
+from generators.atomic_io import json_safe
 from generators.tae import TAE
 from generators.training import (
     _to_tensors,
@@ -179,17 +180,6 @@ def controllability(model: TAE, data: dict[str, torch.Tensor], max_windows: int 
         "mean_gap_m_per_offset": [float(v) for v in gap_end[has].mean(0)] if has.any() else None,
         "forced_intention": forced,
     }
-
-
-def json_safe(obj):
-    """Replace NaN / inf (metrics over empty sets) by None, recursively, so results are valid JSON."""
-    if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj
 
 
 def evaluate(
