@@ -8,14 +8,16 @@ from __future__ import annotations
 
 import math
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy import stats
-from tqdm import tqdm
 
+from agents.rollouts import cached_env, play_episode, run_tasks
+from agents.statistics import mean_interval, wilson_interval
+
+#: Results format: version 2 writes infinities as "inf" / "-inf" (version 1 wrote null), see generators.atomic_io.
+FORMAT = "tae-stress-eval-agent/2"
 RATE_KEYS = ("collision", "at_fault", "risky")
 MEAN_KEYS = ("ego_mean_speed_mps", "ego_distance_m")
 
@@ -48,21 +50,6 @@ class AgentEvalConfig:
             raise ValueError(f"behavior programs apply to TAE-Stress envs only, not {self.env!r}")
 
 
-def _is_tae(env_id: str) -> bool:
-    return env_id.startswith("TAE-Stress") or env_id.startswith("tae_env:")
-
-
-def _episode_metrics_plain(env, info: dict, frames: dict) -> dict:
-    """Episode metrics of a plain highway-env env (collision only; fault and distances are not tracked there)."""
-    return {
-        "collision": bool(info.get("crashed", False)),
-        "at_fault": None,
-        "risky": None,
-        "ego_mean_speed_mps": frames["speed_sum"] / max(frames["steps"], 1),
-        "ego_distance_m": frames["distance"],
-    }
-
-
 def _behavior_fields(behaviors: list[dict] | None) -> dict:
     """Summary of the reset's behaviors: TAE vehicles, their mean aggressiveness (sigma), forced lane changes."""
     tae = [b for b in behaviors or [] if b.get("controller") == "tae"]
@@ -73,13 +60,20 @@ def _behavior_fields(behaviors: list[dict] | None) -> dict:
     }
 
 
-_CACHE: dict = {}
+def _make_env(cfg: AgentEvalConfig) -> tuple[Any, Any]:
+    """The env and the ego policy of ``cfg``."""
+    import gymnasium as gym
+    import highway_env  # noqa: F401  (registers highway-env's ids)
 
+    import tae_env  # noqa: F401  (registers the ids)
+    from agents.policies import make_policy
 
-def _init_worker() -> None:
-    import torch
-
-    torch.set_num_threads(1)
+    try:
+        env = gym.make(cfg.env, config=dict(cfg.config)) if cfg.config else gym.make(cfg.env)
+    except gym.error.Error as exc:
+        raise ValueError(f"cannot make env {cfg.env!r} ({exc}); use TAE-Stress-v0, TAE-Stress-Merge-v0 or a "
+                         "highway-env id such as highway-v0") from exc  # fmt: skip
+    return env, make_policy(cfg.policy)
 
 
 def run_episode(task: tuple[AgentEvalConfig, int]) -> dict:
@@ -88,57 +82,33 @@ def run_episode(task: tuple[AgentEvalConfig, int]) -> dict:
     Every record has the rate and mean keys, ``seed`` and ``steps``; TAE-Stress records also have
     ``collision_type``, ``min_distance``, ``min_ttc``, ``background_collisions``, ``mean_time_headway`` (s, None
     without steady-following samples), and from the reset's behaviors ``tae_vehicles``, ``mean_aggressiveness``
-    (sigma) and ``forced_lane_changes`` (TAE vehicles starting with a commanded lane change).
+    (sigma) and ``forced_lane_changes`` (TAE vehicles starting with a commanded lane change). A plain highway-env
+    env tracks collisions only: its ``at_fault`` and ``risky`` are None.
     """
-    import gymnasium as gym
-    import highway_env  # noqa: F401  (registers highway-env's ids)
-
-    import tae_env  # noqa: F401  (registers the ids)
-    from agents.policies import make_policy
-
     cfg, seed = task
-    key = (cfg.policy, cfg.env, repr(sorted(cfg.config.items())))
-    if key not in _CACHE:
-        _CACHE.clear()
-        try:
-            env = gym.make(cfg.env, config=dict(cfg.config)) if cfg.config else gym.make(cfg.env)
-        except gym.error.Error as exc:
-            raise ValueError(f"cannot make env {cfg.env!r} ({exc}); use TAE-Stress-v0, TAE-Stress-Merge-v0 or a "
-                             "highway-env id such as highway-v0") from exc  # fmt: skip
-        _CACHE[key] = (env, make_policy(cfg.policy))
-    env, policy = _CACHE[key]
+    key = ("eval-agent", cfg.policy, cfg.env, repr(sorted(cfg.config.items())))
+    env, policy = cached_env(key, lambda: _make_env(cfg))
     options = {"behavior": cfg.behavior} if cfg.behavior is not None else None
-    obs, info = env.reset(seed=seed, options=options)
-    behaviors = info.get("behaviors")
-    policy.reset(env)
-    frames = {"steps": 0, "speed_sum": 0.0, "distance": 0.0}
-    base = env.unwrapped
-    dt = 1.0 / base.config["policy_frequency"]
-    done = False
-    while not done:
-        obs, _, terminated, truncated, info = env.step(policy.act(obs, env))
-        done = terminated or truncated
-        frames["steps"] += 1
-        frames["speed_sum"] += float(base.vehicle.speed)
-        frames["distance"] += float(base.vehicle.speed) * dt
+    episode = play_episode(env, seed, policy, options)
+    info = episode.info
     if "episode_metrics" in info:
         m = info["episode_metrics"]
         rec = {k: m[k] for k in (*RATE_KEYS, *MEAN_KEYS, "collision_type", "min_distance", "min_ttc")}
         rec["background_collisions"] = int(m["background_collisions"])
         headway = m["mean_time_headway"]
         rec["mean_time_headway"] = float(headway) if math.isfinite(headway) else None
-        rec.update(_behavior_fields(behaviors))
+        rec.update(_behavior_fields(episode.reset_info.get("behaviors")))
     else:
-        rec = _episode_metrics_plain(env, info, frames)
+        rec = {
+            "collision": bool(info.get("crashed", False)),
+            "at_fault": None,
+            "risky": None,
+            "ego_mean_speed_mps": episode.mean_speed,
+            "ego_distance_m": episode.distance_m,
+        }
     rec["seed"] = seed
-    rec["steps"] = frames["steps"]
+    rec["steps"] = episode.steps
     return rec
-
-
-def wilson(successes: int, n: int) -> list[float]:
-    """Wilson 95 % interval of a rate."""
-    ci = stats.binomtest(successes, n).proportion_ci(confidence_level=0.95, method="wilson")
-    return [float(ci.low), float(ci.high)]
 
 
 def rate_text(record: dict, key: str) -> str:
@@ -147,14 +117,6 @@ def rate_text(record: dict, key: str) -> str:
         return "n/a"
     lo, hi = record[f"{key}_rate_ci95"]
     return f"{record[f'{key}_rate']:.1%} [{lo:.1%}, {hi:.1%}]"
-
-
-def mean_ci(values: np.ndarray) -> list[float]:
-    """Student-t 95 % interval of a mean."""
-    if len(values) < 2:
-        return [float("nan"), float("nan")]
-    half = stats.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / math.sqrt(len(values))
-    return [float(values.mean() - half), float(values.mean() + half)]
 
 
 def summarize(records: list[dict]) -> dict:
@@ -168,26 +130,25 @@ def summarize(records: list[dict]) -> dict:
             continue
         hits = int(sum(bool(v) for v in vals))
         out[f"{k}_rate"] = hits / len(vals)
-        out[f"{k}_rate_ci95"] = wilson(hits, len(vals))
+        out[f"{k}_rate_ci95"] = wilson_interval(hits, len(vals))
     for k in MEAN_KEYS:
         vals = np.asarray([r[k] for r in records], dtype=float)
         out[f"{k}_mean"] = float(vals.mean())
-        out[f"{k}_ci95"] = mean_ci(vals)
+        out[f"{k}_ci95"] = mean_interval(vals)
     return out
 
 
-def evaluate(config: AgentEvalConfig, workers: int = 1, progress: bool = True) -> dict:
-    """Run the episodes (in ``workers`` processes) and return the summary with the per-episode records."""
+def evaluate(
+    config: AgentEvalConfig, workers: int = 1, progress: bool = True, backend: str = "local", address: str | None = None
+) -> dict:
+    """Run the episodes (in ``workers`` processes, or Ray tasks) and return the summary with the per-episode
+    records (``format``: :data:`FORMAT`)."""
     tasks = [(config, config.seed + i) for i in range(config.episodes)]
     t0 = time.perf_counter()
-    if workers <= 1:
-        _init_worker()
-        records = [run_episode(t) for t in tqdm(tasks, desc=config.policy, disable=not progress)]
-    else:
-        with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker) as pool:
-            it = pool.map(run_episode, tasks, chunksize=2)
-            records = list(tqdm(it, total=len(tasks), desc=config.policy, disable=not progress))
+    desc = config.policy if progress else None
+    records = run_tasks(run_episode, tasks, workers=workers, backend=backend, address=address, desc=desc)
     return {
+        "format": FORMAT,
         "config": asdict(config),
         "seeds": [config.seed, config.seed + config.episodes - 1],
         "wall_s": time.perf_counter() - t0,

@@ -42,7 +42,8 @@ from typing import Any
 import numpy as np
 
 from agents.adversary import AdversaryController, load_adversary
-from agents.evaluation import mean_ci, rate_text, wilson
+from agents.evaluation import rate_text
+from agents.statistics import mean_interval, wilson_interval
 from benchmarks.report import header, publish
 from tae_env.config import json_dict_arg
 
@@ -115,6 +116,7 @@ def run_mode(
         rec = env.episode_summary()
         rec.pop("returns")
         rec["seed"] = seed
+        # a distance or gap never measured (inf) is no value: summarize() leaves None out of medians and minima
         records.append({k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in rec.items()})
     wall = time.perf_counter() - t0
     return {"summary": summarize(records, steps, wall), "episodes": records}
@@ -129,17 +131,17 @@ def summarize(records: list[dict], steps: int, wall: float) -> dict[str, Any]:
     for k in RATES:
         hits = sum(bool(r[k]) for r in records)
         out[f"{k}_rate"] = hits / n
-        out[f"{k}_rate_ci95"] = wilson(hits, n)
+        out[f"{k}_rate_ci95"] = wilson_interval(hits, n)
     for k in MEANS:
         vals = np.asarray([r[k] for r in records], dtype=float)
         out[f"{k}_mean"] = float(vals.mean())
-        out[f"{k}_ci95"] = [None if not np.isfinite(v) else v for v in mean_ci(vals)]
+        out[f"{k}_ci95"] = mean_interval(vals)
     dist = np.asarray([r["min_distance"] for r in records if r["min_distance"] is not None], dtype=float)
     out["min_distance_median_m"] = float(np.median(dist)) if len(dist) else None
     out["min_distance_min_m"] = float(dist.min()) if len(dist) else None
     close = int((dist < CLOSE_M - 1e-6).sum())
     out["closer_than_2m_rate"] = close / n
-    out["closer_than_2m_rate_ci95"] = wilson(close, n)
+    out["closer_than_2m_rate_ci95"] = wilson_interval(close, n)
     gaps = [r["adversary_ego_gap_min_m"] for r in records if r["adversary_ego_gap_min_m"] is not None]
     out["adversary_ego_gap_min_median_m"] = float(np.median(gaps)) if gaps else None
     out["collision_types"] = dict(Counter(r["collision_type"] for r in records if r["collision_type"]))

@@ -19,18 +19,17 @@ from __future__ import annotations
 
 import argparse
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 from scipy import stats
-from tqdm import tqdm
 
 from agents.evaluation import rate_text
+from agents.rollouts import IDM_EGO, idm_ego_env, play_episode, run_tasks
+from agents.statistics import wilson_interval
 from benchmarks.report import header, publish
 from generators.model_store import checkpoint_identity
 
-IDM_EGO = "highway_env.vehicle.behavior.IDMVehicle"
 OFFSETS = (-3.0, -2.0, -1.0, 0.0, 0.5, 1.0, 1.5)
 SUMMARY_KEYS = (
     "collision",
@@ -50,33 +49,13 @@ SUMMARY_KEYS = (
     "frames",
 )
 
-_ENV = None
-
-
-def _init_worker() -> None:
-    import torch
-
-    torch.set_num_threads(1)
-
 
 def run_episode(task: tuple[str, dict, int, dict]) -> dict:
     """One episode of ``env_id`` with ``behavior`` and ``seed``; returns the episode metrics (no per-vehicle list),
     plus the vehicle-step counts behind the shares."""
-    import gymnasium as gym
-
-    import tae_env  # noqa: F401  (registers the ids)
-
-    global _ENV
     env_id, behavior, seed, config = task
-    key = (env_id, tuple(sorted(config.items())))
-    if _ENV is None or _ENV[0] != key:
-        _ENV = (key, gym.make(env_id, config={"ego_vehicle_type": IDM_EGO, **config}).unwrapped)
-    env = _ENV[1]
-    env.reset(seed=seed, options={"behavior": behavior})
-    done = False
-    while not done:
-        *_, terminated, truncated, info = env.step(1)
-        done = terminated or truncated
+    env = idm_ego_env(env_id, config)
+    info = play_episode(env, seed, options={"behavior": behavior}).info
     m = info["episode_metrics"]
     out = {k: m[k] for k in SUMMARY_KEYS}
     out["seed"] = seed
@@ -90,22 +69,6 @@ def run_episode(task: tuple[str, dict, int, dict]) -> dict:
     out["commanded_headway_s"] = float(np.mean([b["headway_s"] for b in tae])) if tae else float("nan")
     out["commanded_lane_changes"] = sum(b["intention"] in ("left", "right") for b in tae)
     return out
-
-
-def _run_all(tasks: list, workers: int, desc: str) -> list[dict]:
-    if workers <= 1:
-        _init_worker()
-        return [run_episode(t) for t in tqdm(tasks, desc=desc)]
-    with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker) as pool:
-        return list(tqdm(pool.map(run_episode, tasks, chunksize=4), total=len(tasks), desc=desc))
-
-
-def wilson(successes: int, n: int) -> list[float]:
-    """Wilson 95% interval of a rate."""
-    if n == 0:
-        return [float("nan"), float("nan")]
-    ci = stats.binomtest(successes, n).proportion_ci(confidence_level=0.95, method="wilson")
-    return [float(ci.low), float(ci.high)]
 
 
 def prior_histogram(bins_s: np.ndarray, mu: float, sigma: float) -> np.ndarray:
@@ -125,7 +88,7 @@ def realism(args: argparse.Namespace) -> dict:
 
     tasks = [(args.env, {"program": "sample"}, args.seed + i, _env_config(args)) for i in range(args.episodes)]
     t0 = time.perf_counter()
-    eps = _run_all(tasks, args.workers, "sample episodes")
+    eps = run_tasks(run_episode, tasks, workers=args.workers, desc="sample episodes")
     wall = time.perf_counter() - t0
     model, _ = load_model(args.checkpoint)
     bins = np.asarray(eps[0]["headway_bins_s"])
@@ -154,7 +117,7 @@ def realism(args: argparse.Namespace) -> dict:
         "fallback_vehicle_steps": fallbacks,
         "background_collision_episodes": bg_eps,
         "background_collision_episode_rate": bg_eps / len(eps),
-        "background_collision_episode_rate_ci95": wilson(bg_eps, len(eps)),
+        "background_collision_episode_rate_ci95": wilson_interval(bg_eps, len(eps)),
         "background_collision_seeds": [e["seed"] for e in eps if e["background_collisions"] > 0],
         "offroad_vehicle_step_share": offroad,
         "lane_changes_per_episode": float(np.mean([e["lane_changes_done"] for e in eps])),
@@ -192,7 +155,7 @@ def sweep(args: argparse.Namespace) -> dict:
         spec["intention"] = args.intention
     tasks = [(args.env, {**spec, "offset": off}, seed, _env_config(args)) for off in offsets for seed in seeds]
     t0 = time.perf_counter()
-    eps = _run_all(tasks, args.workers, "sweep episodes")
+    eps = run_tasks(run_episode, tasks, workers=args.workers, desc="sweep episodes")
     wall = time.perf_counter() - t0
     rows = []
     for k, off in enumerate(offsets):
@@ -213,9 +176,9 @@ def sweep(args: argparse.Namespace) -> dict:
                 "commanded_lane_changes_per_episode": float(np.mean([e["commanded_lane_changes"] for e in group])),
                 "headway_samples": samples,
                 "risky_rate": risky / n,
-                "risky_rate_ci95": wilson(risky, n),
+                "risky_rate_ci95": wilson_interval(risky, n),
                 "collision_rate": col / n,
-                "collision_rate_ci95": wilson(col, n),
+                "collision_rate_ci95": wilson_interval(col, n),
                 "at_fault_rate": fault / n,
                 "background_collision_episode_rate": bg / n,
                 "min_ttc_median_s": float(np.median([e["min_ttc"] for e in group])),

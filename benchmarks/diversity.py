@@ -35,18 +35,16 @@ import argparse
 import json
 import time
 import warnings
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
-from benchmarks.report import header
+from agents.rollouts import IDM_EGO, idm_ego_env, play_episode, run_tasks
+from benchmarks.report import command_main, header
 from generators.atomic_io import atomic_write_json
 from generators.evaluation import DPGMM_THRESHOLDS, dpgmm_cluster_counts
 from tae_env.config import json_dict_arg
 
-IDM_EGO = "highway_env.vehicle.behavior.IDMVehicle"
 WINDOW_STEPS = 30  # 3 s at 10 Hz, as generators.windows.FUTURE_STEPS
 FRAME_S = 0.1
 LANE_CHANGE_M = 2.0
@@ -58,14 +56,6 @@ OPEN_LOOP_ROWS = (
     ("tae", "open loop: TAE, 6 modes per window"),
     ("vanilla_aae", "open loop: vanilla AAE, 6 modes per window"),
 )
-
-_ENVS: dict = {}
-
-
-def _init_worker() -> None:
-    import torch
-
-    torch.set_num_threads(1)
 
 
 def traffic_kinds(sweep_offsets: list[float]) -> dict[str, dict]:
@@ -113,44 +103,22 @@ def trajectory_windows(
     return windows.astype(np.float32), np.stack([veh, t0], axis=1).astype(np.int64)
 
 
-def _env(env_id: str, config: dict):
-    import gymnasium as gym
-
-    import tae_env  # noqa: F401  (registers the ids)
-
-    key = (env_id, json.dumps(config, sort_keys=True))
-    if key not in _ENVS:
-        _ENVS[key] = gym.make(env_id, config=config).unwrapped
-    return _ENVS[key]
-
-
 def run_episode(task: tuple[str, dict, dict, int, int, int]) -> dict:
     """One episode of ``env_id`` with ``config`` (10 Hz steps, IDM ego), ``behavior`` and ``seed``; returns the 3 s
     windows of its background vehicles and the episode's TAE control share."""
     env_id, config, behavior, seed, warmup, stride = task
-    env = _env(env_id, {**config, "ego_vehicle_type": IDM_EGO, "policy_frequency": 10})
-    env.reset(seed=seed, options={"behavior": behavior})
-    rows = env.bg_rows
-    s = env.state
-    pos, ok = [np.stack([s.x[rows], s.y[rows]], -1)], [s.active[rows] & ~s.crashed[rows]]
-    done = False
-    while not done:
-        *_, terminated, truncated, info = env.step(1)
-        done = terminated or truncated
-        s = env.state
+    env = idm_ego_env(env_id, {**config, "ego_vehicle_type": IDM_EGO, "policy_frequency": 10})
+    pos, ok = [], []
+
+    def record(env) -> None:
+        s, rows = env.state, env.bg_rows
         pos.append(np.stack([s.x[rows], s.y[rows]], -1))
         ok.append(s.active[rows] & ~s.crashed[rows])
+
+    info = play_episode(env, seed, options={"behavior": behavior}, on_step=record).info
     windows, _ = trajectory_windows(np.stack(pos, 1), np.stack(ok, 1), start=warmup, stride=stride)
     m = info["episode_metrics"]
     return {"seed": seed, "windows": windows, "tae_control_share": float(m["tae_control_share"]), "frames": len(pos)}
-
-
-def _run(tasks: list[tuple], workers: int, desc: str) -> list[dict]:
-    if workers <= 1:
-        _init_worker()
-        return [run_episode(t) for t in tqdm(tasks, desc=desc)]
-    with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker) as pool:
-        return list(tqdm(pool.map(run_episode, tasks, chunksize=2), total=len(tasks), desc=desc))
 
 
 def displacement_stats(windows: np.ndarray) -> dict:
@@ -223,7 +191,7 @@ def run(args: argparse.Namespace, argv: list[str] | None = None, command: str | 
         t_kind = time.perf_counter()
         cfg = {**config, "idm_share": spec["idm_share"]}
         tasks = [(args.env, cfg, spec["behavior"], sd, warmup, args.stride_steps) for sd in seeds]
-        eps = _run(tasks, args.workers, name)
+        eps = run_tasks(run_episode, tasks, workers=args.workers, desc=name)
         windows[name] = np.concatenate([e["windows"] for e in eps])
         share = float(np.mean([e["tae_control_share"] for e in eps])) if spec["idm_share"] < 1 else None
         results[name] = {
@@ -338,9 +306,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(p)
-    run(p.parse_args(argv), argv)
+    command_main(__doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":

@@ -24,50 +24,29 @@ from __future__ import annotations
 
 import argparse
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
-from tqdm import tqdm
 
-from agents.evaluation import mean_ci, wilson
-from benchmarks.report import header, publish
+from agents.rollouts import IDM_EGO, idm_ego_env, play_episode, run_tasks
+from agents.statistics import bootstrap_interval, mean_interval, wilson_interval
+from benchmarks.report import command_main, header, publish
 from generators.atomic_io import atomic_write_json
 from tae_env.config import json_dict_arg
 
-IDM_EGO = "highway_env.vehicle.behavior.IDMVehicle"
 EVENTS = ("collision", "any_collision", "ttc_below_2s")
 CRITICAL_TTC_S = 2.0
+BOOTSTRAP_RESAMPLES = 4000
 IS_SEED_BASE = 1_000_000  # the IS run's seeds, disjoint from the reference run's
-
-_ENV = None
-
-
-def _init_worker() -> None:
-    import torch
-
-    torch.set_num_threads(1)
 
 
 def run_episode(task: tuple[str, float, int, dict, int | str]) -> dict:
     """One episode of ``env_id`` under ``sample`` behaviors with ``shift`` and ``seed``, highway-env's IDM+MOBIL
     vehicle as the ego; returns the events and ln p/q of the episode's draws."""
-    import gymnasium as gym
-
-    import tae_env  # noqa: F401  (registers the ids)
-
-    global _ENV
     env_id, shift, seed, config, tilted = task
-    key = (env_id, tuple(sorted(config.items())))
-    if _ENV is None or _ENV[0] != key:
-        _ENV = (key, gym.make(env_id, config={"ego_vehicle_type": IDM_EGO, **config}).unwrapped)
-    env = _ENV[1]
-    env.reset(seed=seed, options={"behavior": {"program": "sample", "shift": shift, "shift_vehicles": tilted}})
-    done = False
-    while not done:
-        *_, terminated, truncated, info = env.step(1)
-        done = terminated or truncated
+    env = idm_ego_env(env_id, config)
+    behavior = {"program": "sample", "shift": shift, "shift_vehicles": tilted}
+    info = play_episode(env, seed, options={"behavior": behavior}).info
     m = info["episode_metrics"]
     return {
         "seed": seed,
@@ -79,20 +58,11 @@ def run_episode(task: tuple[str, float, int, dict, int | str]) -> dict:
     }
 
 
-def _run(tasks: list[tuple], workers: int, desc: str) -> list[dict]:
-    if workers <= 1:
-        _init_worker()
-        return [run_episode(t) for t in tqdm(tasks, desc=desc)]
-    with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker) as pool:
-        return list(tqdm(pool.map(run_episode, tasks, chunksize=4), total=len(tasks), desc=desc))
-
-
-def bootstrap_interval(terms: np.ndarray, seed: int) -> list[float]:
-    """Percentile bootstrap 95% interval of the mean of ``terms`` (seeded)."""
+def mean_bootstrap_interval(terms: np.ndarray, seed: int) -> list[float]:
+    """Percentile bootstrap 95% interval of the mean of ``terms`` [N] (seeded; a constant sample's is its value)."""
     if terms.std() == 0.0:
         return [float(terms.mean()), float(terms.mean())]
-    res = stats.bootstrap((terms,), np.mean, confidence_level=0.95, method="percentile", rng=seed, n_resamples=4000)
-    return [float(res.confidence_interval.low), float(res.confidence_interval.high)]
+    return bootstrap_interval((terms,), np.mean, np.random.default_rng(seed), BOOTSTRAP_RESAMPLES)
 
 
 def estimate(reference: list[dict], proposal: list[dict], n: int, seed: int = 0) -> dict:
@@ -111,17 +81,17 @@ def estimate(reference: list[dict], proposal: list[dict], n: int, seed: int = 0)
         hit = np.array([r[ev] for r in proposal], dtype=float)
         terms = w * hit
         p_ref = float(ref.mean())
-        ci_is = mean_ci(terms)
+        ci_is = mean_interval(terms)
         var_naive = p_ref * (1.0 - p_ref)
         var_is = float(terms.var(ddof=1))
         out[ev] = {
-            "reference": {"episodes": len(ref), "rate": p_ref, "ci95": wilson(int(ref.sum()), len(ref))},
-            "naive": {"episodes": n, "rate": float(naive.mean()), "ci95": wilson(int(naive.sum()), n)},
+            "reference": {"episodes": len(ref), "rate": p_ref, "ci95": wilson_interval(int(ref.sum()), len(ref))},
+            "naive": {"episodes": n, "rate": float(naive.mean()), "ci95": wilson_interval(int(naive.sum()), n)},
             "importance": {
                 "episodes": len(terms),
                 "rate": float(terms.mean()),
                 "ci95": ci_is,
-                "ci95_bootstrap": bootstrap_interval(terms, seed),
+                "ci95_bootstrap": mean_bootstrap_interval(terms, seed),
                 "proposal_event_rate": float(hit.mean()),
             },
             "importance_covers_reference": bool(ci_is[0] <= p_ref <= ci_is[1]),
@@ -144,8 +114,8 @@ def run(args: argparse.Namespace, argv: list[str] | None = None, command: str | 
     t0 = time.perf_counter()
     ref_tasks = [(args.env, 0.0, args.seed + i, config, tilted) for i in range(args.reference_episodes)]
     is_tasks = [(args.env, args.shift, IS_SEED_BASE + args.seed + i, config, tilted) for i in range(args.episodes)]
-    reference = _run(ref_tasks, args.workers, "naive (reference)")
-    proposal = _run(is_tasks, args.workers, f"proposal shift {args.shift:+g}")
+    reference = run_tasks(run_episode, ref_tasks, workers=args.workers, desc="naive (reference)")
+    proposal = run_tasks(run_episode, is_tasks, workers=args.workers, desc=f"proposal shift {args.shift:+g}")
     result = header("importance", argv)
     if command:
         result["command"] = command
@@ -209,9 +179,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(p)
-    run(p.parse_args(argv), argv)
+    command_main(__doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":

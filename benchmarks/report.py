@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from generators.atomic_io import atomic_write_json
 
@@ -26,3 +29,16 @@ def publish(result: dict, json_path: str | None) -> None:
     print(json.dumps(result, indent=2))
     if json_path:
         atomic_write_json(Path(json_path), result)
+
+
+def command_main(
+    doc: str,
+    add_arguments: Callable[[argparse.ArgumentParser], None],
+    run: Callable[[argparse.Namespace, list[str] | None], Any],
+    argv: list[str] | None = None,
+) -> None:
+    """``python -m benchmarks.NAME``: parse ``argv`` with the options of ``add_arguments`` (the module docstring
+    ``doc`` as the description, verbatim) and call ``run(args, argv)``."""
+    parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    run(parser.parse_args(argv), argv)

@@ -10,8 +10,9 @@ from highway_env.vehicle.behavior import IDMVehicle
 
 import tae_env  # noqa: F401
 from agents.behavior_aware import BehaviorAwarePolicy, PlannedVehicle
-from agents.evaluation import AgentEvalConfig, evaluate, summarize, wilson
+from agents.evaluation import AgentEvalConfig, evaluate, summarize
 from agents.policies import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER, make_policy
+from agents.statistics import wilson_interval
 
 SMALL = {"vehicles_count": 8, "duration": 5.0}
 
@@ -125,7 +126,7 @@ def test_make_policy_errors_name_the_choices(tmp_path):
 
 
 def test_rates_have_wilson_intervals_and_evaluation_is_repeatable():
-    lo, hi = wilson(0, 100)
+    lo, hi = wilson_interval(0, 100)
     assert lo == 0.0 and 0.03 < hi < 0.04
     s = summarize(
         [

@@ -150,6 +150,7 @@ def test_bench_throughput_cli_writes_json_with_its_command(tmp_path, capsys):
 def test_closed_loop_benchmark_drives_traffic_with_the_given_checkpoint(tmp_path):
     import json
 
+    from agents.rollouts import cached_envs
     from benchmarks import closed_loop
     from generators.dataset import file_sha256
     from generators.model_store import previous_checkpoint_path
@@ -160,7 +161,7 @@ def test_closed_loop_benchmark_drives_traffic_with_the_given_checkpoint(tmp_path
     assert closed_loop.main(argv) == 0
     result = json.loads(out.read_text())
     assert result["checkpoint"] == {"path": str(older), "sha256": file_sha256(older)}
-    assert closed_loop._ENV[1].model_metadata["package_version"] == "0.1.0"  # the env really loaded that file
+    assert cached_envs()[-1].model_metadata["package_version"] == "0.1.0"  # the env really loaded that file
     assert result["episodes"] == 1 and 0.0 < result["tae_control_share"] <= 1.0
 
 

@@ -168,7 +168,8 @@ def test_bad_input_is_a_clear_error(tmp_path, capsys, args, message):
 
 
 def test_changes_against_offset_0_and_their_intervals():
-    from benchmarks.sweep import csv_text, markdown_table, summarize
+    from benchmarks.sweep_report import csv_text, markdown_table
+    from benchmarks.sweep_statistics import summarize
 
     config = SweepConfig(env_config=SHORT, episodes=20, offsets=(-1.0, 0.0, 1.0))
 

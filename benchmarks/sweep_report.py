@@ -1,0 +1,142 @@
+"""The sweep's reports: the markdown table, the CSV (one row per setting) and the dose-response PNG."""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.evaluation import RATE_KEYS
+from benchmarks.sweep_statistics import CHANGE_KEYS, TTC_QUANTILES
+from generators.atomic_io import atomic_path
+
+
+def _fmt(v: float, spec: str, unit: str = "") -> str:
+    if math.isinf(v):
+        return ("+" if "+" in spec else "") + "inf" if v > 0 else "-inf"
+    return format(v, spec) + unit
+
+
+def _interval(v: float | None, ci: list | None, spec: str, scale: float = 1.0, unit: str = "") -> str:
+    """``v [lo, hi]`` (``n/a`` for None; the interval left off when it is undefined)."""
+    if v is None or math.isnan(v):
+        return "n/a"
+    text = _fmt(v * scale, spec, unit)
+    if ci is None or any(c is None or math.isnan(c) for c in ci):
+        return text
+    lo, hi = (_fmt(c * scale, spec) for c in ci)
+    return f"{text} [{lo}, {hi}]"
+
+
+def markdown_table(rows: list[dict]) -> str:
+    """The per-setting table (rates with Wilson 95% intervals, the rest with paired-bootstrap 95% intervals)."""
+    lines = [
+        "| setting | episodes | collision | at fault | risky | min TTC q10 (s) | min TTC q50 (s) | risky p - p0 | "
+        "risky (p - p0) / p0 | collision p - p0 | collision (p - p0) / p0 | mean headway (s) | "
+        "background collisions |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        cells = [
+            r["setting"],
+            str(r["episodes"]),
+            *(_interval(r[f"{k}_rate"], r[f"{k}_rate_ci95"], ".1f", 100, "%") for k in RATE_KEYS),
+            *(_interval(r[f"min_ttc_q{round(q * 100):02d}_s"], r[f"min_ttc_q{round(q * 100):02d}_s_ci95"], ".1f")
+              for q in TTC_QUANTILES),
+        ]  # fmt: skip
+        for k in CHANGE_KEYS:
+            if r["reference"]:
+                cells += ["reference", "reference"]
+                continue
+            cells.append(_interval(r[f"{k}_abs_change"], r[f"{k}_abs_change_ci95"], "+.1f", 100, " pp"))
+            cells.append(_interval(r[f"{k}_rel_change"], r[f"{k}_rel_change_ci95"], "+.0f", 100, "%"))
+        cells.append(_interval(r["mean_time_headway_s"], None, ".2f"))
+        cells.append(_interval(r["background_collision_episode_rate"], None, ".0f", 100, "%"))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+CSV_FIELDS = (
+    "setting",
+    "offset",
+    "intention",
+    "affected",
+    "episodes",
+    *(f"{k}_{x}" for k in RATE_KEYS for x in ("rate", "rate_lo", "rate_hi")),
+    *(f"min_ttc_q{round(q * 100):02d}_s{x}" for q in TTC_QUANTILES for x in ("", "_lo", "_hi")),
+    *(f"{k}_{c}{x}" for k in CHANGE_KEYS for c in ("abs_change", "rel_change") for x in ("", "_lo", "_hi")),
+    "ego_mean_speed_mps_mean",
+    "mean_time_headway_s",
+    "mean_aggressiveness",
+    "forced_lane_changes_mean",
+    "background_collision_episode_rate",
+)
+
+
+def _csv_value(v: Any) -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else repr(v)
+    return str(v)
+
+
+def csv_text(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(CSV_FIELDS)
+    for r in rows:
+        flat = dict(r)
+        for key, ci in r.items():
+            if key.endswith("_ci95"):
+                stem = key[: -len("_ci95")]
+                flat[stem + "_lo"], flat[stem + "_hi"] = ci if ci is not None else (None, None)
+        w.writerow([_csv_value(flat.get(k)) for k in CSV_FIELDS])
+    return buf.getvalue()
+
+
+def plot(rows: list[dict], path: Path, title: str) -> None:
+    """Dose-response PNG: risky and collision rate (Wilson 95% bands) against the offset; the switch as markers."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import PercentFormatter
+
+    sweep = [r for r in rows if r["intention"] is None]
+    switch = [r for r in rows if r["intention"] is not None]
+    x = np.asarray([r["offset"] for r in sweep])
+    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
+    for k, colour, label in (("risky", "tab:orange", "risky (< 0.5 m)"), ("collision", "tab:red", "collision")):
+        y = np.asarray([r[f"{k}_rate"] for r in sweep])
+        lo = np.asarray([r[f"{k}_rate_ci95"][0] for r in sweep])
+        hi = np.asarray([r[f"{k}_rate_ci95"][1] for r in sweep])
+        ax.plot(x, y, "o-", color=colour, label=label)
+        ax.fill_between(x, lo, hi, color=colour, alpha=0.2, linewidth=0)
+        for j, r in enumerate(switch):
+            lo_s, hi_s = r[f"{k}_rate_ci95"]
+            ax.errorbar(
+                [r["offset"] + 0.08 * (1 if k == "risky" else -1)],
+                [r[f"{k}_rate"]],
+                yerr=[[r[f"{k}_rate"] - lo_s], [hi_s - r[f"{k}_rate"]]],
+                fmt="*",
+                markersize=11,
+                color=colour,
+                capsize=3,
+                label=f"{label}, {r['setting']} ({r['intention']}, {r['affected']})" if j == 0 else None,
+            )
+    ax.set_xlabel("aggressiveness offset (prior sigma, + = shorter headways)")
+    ax.set_ylabel("episode rate (95% Wilson band)")
+    ax.set_ylim(bottom=0)
+    ax.yaxis.set_major_formatter(PercentFormatter(1.0))
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
