@@ -1,7 +1,9 @@
 """Stable-Baselines3 training of ego policies (PPO, DQN) in TAE-Stress envs and plain highway-env envs.
 
-Library entry point :func:`train` (configured by :class:`TrainAgentConfig`), command-line hook :func:`add_parser`
-(the ``train-agent`` subcommand, handled by :func:`run_from_args`) and :func:`load_policy` for saved models.
+Library entry point :func:`train` (configured by :class:`~agents.training_config.TrainAgentConfig`), command-line
+hook :func:`~agents.training_config.add_parser` (the ``train-agent`` subcommand, handled by :func:`run_from_args`;
+both also importable from here) and :func:`load_policy` for saved models. The run's envs are built in
+:mod:`agents.training_envs`, its callbacks in :mod:`agents.training_callbacks`.
 
 A run directory ``OUT`` holds::
 
@@ -17,12 +19,9 @@ from __future__ import annotations
 
 import argparse
 import copy
-import dataclasses
-import functools
 import importlib.metadata
 import importlib.util
 import json
-import math
 import os
 import platform
 import re
@@ -30,533 +29,42 @@ import shlex
 import sys
 import time
 import warnings
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import highway_env  # noqa: F401  (registers highway-env's ids)
-import numpy as np
 from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.vec_env import VecEnv
 
-import tae_env
-from tae_env.config import BEHAVIOR_PROGRAMS, json_dict_arg, validate_config
+from agents.training_callbacks import (
+    AtomicCheckpointCallback,
+    CurriculumCallback,
+    FixedSeedEvalCallback,
+    TqdmCallback,
+    atomic_save,
+)
+from agents.training_config import (
+    FLAGS,
+    HYPERPARAMETERS,
+    RUN_FIELDS,
+    TrainAgentConfig,
+    add_parser,
+    config_from_args,
+)
+from agents.training_envs import build_eval_env, build_vec_env, eval_seeds
+from generators.atomic_io import atomic_write_json
 
-ALGOS = ("ppo", "dqn")
-ALGO_CLASSES: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "dqn": DQN}
-#: TAE-Stress env ids (the ``behavior`` and ``curriculum`` options apply to these only).
-TAE_ENV_IDS = tuple(tae_env.ENV_IDS)
-DEVICES = ("cpu", "cuda", "auto")
-#: Evaluation episode i (0-based) of every evaluation is seeded with EVAL_SEED_BASE + i.
-EVAL_SEED_BASE = 10_000
-#: The curriculum's largest aggressiveness offset (prior sigma), reached at the end of training.
-CURRICULUM_FINAL_MAX_OFFSET = 1.5
-#: Behavior programs the curriculum can start from.
-CURRICULUM_PROGRAMS = ("sample", "sweep")
+__all__ = ["ALGO_CLASSES", "TrainAgentConfig", "add_parser", "load_policy", "run_from_args", "train"]
+
 CHECKPOINT_PREFIX = "rl_model"
 _CHECKPOINT_RE = re.compile(rf"^{CHECKPOINT_PREFIX}_(\d+)_steps\.zip$")
+ALGO_CLASSES: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "dqn": DQN}
 
-#: PPO hyperparameters (highway-env's PPO example): rollouts of 256 steps per sub-env, minibatches of 64, 10 epochs,
-#: learning rate 5e-4, discount 0.8, separate policy and value MLPs of 256-256.
-PPO_KWARGS: dict[str, Any] = {
-    "n_steps": 256,
-    "batch_size": 64,
-    "n_epochs": 10,
-    "learning_rate": 5e-4,
-    "gamma": 0.8,
-    "policy_kwargs": {"net_arch": [256, 256]},
-}
-#: DQN hyperparameters (highway-env's DQN example): replay buffer 15000 transitions, learning starts after 200
-#: steps, one gradient step of a 32-batch per env step, target network update every 50 steps, epsilon decaying over
-#: the first 70 % of training, learning rate 5e-4, discount 0.8, Q-network MLP 256-256.
-DQN_KWARGS: dict[str, Any] = {
-    "buffer_size": 15_000,
-    "learning_starts": 200,
-    "batch_size": 32,
-    "train_freq": 1,
-    "gradient_steps": 1,
-    "target_update_interval": 50,
-    "exploration_fraction": 0.7,
-    "learning_rate": 5e-4,
-    "gamma": 0.8,
-    "policy_kwargs": {"net_arch": [256, 256]},
-}
-HYPERPARAMETERS = {"ppo": PPO_KWARGS, "dqn": DQN_KWARGS}
 
-#: Fields that define a run: ``--resume`` refuses a directory whose stored values differ.
-RUN_FIELDS = (
-    "algo",
-    "env_id",
-    "behavior",
-    "offset",
-    "vehicles",
-    "n_envs",
-    "seed",
-    "eval_episodes",
-    "curriculum",
-    "config",
-)
-#: The command-line flag of each config field (for messages).
-FLAGS = {
-    "algo": "--algo",
-    "env_id": "--env",
-    "behavior": "--behavior",
-    "offset": "--offset",
-    "vehicles": "--vehicles",
-    "timesteps": "--timesteps",
-    "n_envs": "--n-envs",
-    "seed": "--seed",
-    "out": "--out",
-    "eval_freq": "--eval-freq",
-    "eval_episodes": "--eval-episodes",
-    "checkpoint_freq": "--checkpoint-freq",
-    "curriculum": "--curriculum",
-    "resume": "--resume",
-    "quiet": "--quiet",
-    "device": "--device",
-    "config": "--env-config",
-}
-
-
-def _bad(name: str, value: Any, allowed: str) -> ValueError:
-    return ValueError(
-        f"TrainAgentConfig.{name} ({FLAGS.get(name, name)}) = {value!r} is not allowed; expected {allowed}"
-    )
-
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
-
-
-def _env_ids() -> tuple[list[str], list[str]]:
-    """The registered TAE-Stress ids and highway-env ids."""
-    highway = sorted(
-        k
-        for k, spec in gym.registry.items()
-        if isinstance(spec.entry_point, str) and spec.entry_point.startswith("highway_env.")
-    )
-    return list(TAE_ENV_IDS), highway
-
-
-def _json_normal(obj: Any) -> Any:
-    """``obj`` as it reads back from JSON (tuples become lists)."""
-    return json.loads(json.dumps(obj, allow_nan=False))
-
-
-@dataclass(frozen=True)
-class TrainAgentConfig:
-    """Settings of one training run; invalid values raise ``ValueError`` naming the field and what is allowed.
-
-    ``out``: run directory. ``algo``: ppo or dqn. ``env_id``: a TAE-Stress id or a highway-env id (e.g.
-    highway-fast-v0, the IDM-traffic baseline). ``behavior`` / ``offset`` (sigma, sweep only): the TAE-Stress
-    behavior program (None = the env's default, sample). ``vehicles``: background vehicles (``vehicles_count``;
-    None = the env's default). ``timesteps``: total env steps of the run (PPO rounds up to whole rollouts).
-    ``n_envs``: sub-envs (SubprocVecEnv when > 1). ``seed``: root seed of the model, the sub-envs (seed + i) and the
-    curriculum. ``eval_freq``: env steps between evaluations (0 = no evaluation); an evaluation also runs at the end.
-    ``eval_episodes``: episodes per evaluation, seeded ``EVAL_SEED_BASE + i``. ``checkpoint_freq``: env steps
-    between checkpoints (0 = none; the final one is always written). ``curriculum``: widen the aggressiveness
-    range during training (see :class:`CurriculumWrapper`). ``resume``: continue the run in ``out``. ``quiet``: no
-    progress output. ``device``: torch device of the model. ``config``: env config merged over the defaults.
-    """
-
-    out: str
-    algo: str = "ppo"
-    env_id: str = "TAE-Stress-v0"
-    behavior: str | None = None
-    offset: float | None = None
-    vehicles: int | None = None
-    timesteps: int = 100_000
-    n_envs: int = 1
-    seed: int = 0
-    eval_freq: int = 10_000
-    eval_episodes: int = 10
-    checkpoint_freq: int = 10_000
-    curriculum: bool = False
-    resume: bool = False
-    quiet: bool = False
-    device: str = "cpu"
-    config: dict[str, Any] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.out, (str, os.PathLike)) or not str(self.out):
-            raise _bad("out", self.out, "a directory path")
-        object.__setattr__(self, "out", os.fspath(self.out))
-        if self.algo not in ALGOS:
-            raise _bad("algo", self.algo, f"one of {ALGOS}")
-        tae_ids, highway_ids = _env_ids()
-        if self.env_id not in tae_ids and self.env_id not in highway_ids:
-            raise _bad(
-                "env_id",
-                self.env_id,
-                f"a TAE-Stress id {tae_ids} or a highway-env id such as highway-fast-v0, highway-v0, merge-v0 "
-                f"({len(highway_ids)} registered)",
-            )
-        if self.behavior is not None:
-            if not self.is_tae:
-                raise _bad("behavior", self.behavior, f"None for {self.env_id} (behavior programs are TAE-Stress only)")
-            if self.behavior not in BEHAVIOR_PROGRAMS:
-                raise _bad("behavior", self.behavior, f"None or one of {BEHAVIOR_PROGRAMS}")
-        if self.offset is not None:
-            if isinstance(self.offset, bool) or not isinstance(self.offset, (int, float)):
-                raise _bad("offset", self.offset, "None or a finite number (sigma)")
-            if self.behavior != "sweep":
-                raise _bad("offset", self.offset, 'None unless behavior is "sweep"')
-            if not (math.isfinite(self.offset) and -6.0 <= self.offset <= 6.0):
-                raise _bad("offset", self.offset, "a number in [-6, 6] (sigma)")
-            object.__setattr__(self, "offset", float(self.offset))
-        if self.vehicles is not None and (not _is_int(self.vehicles) or not 0 <= self.vehicles <= 500):
-            raise _bad("vehicles", self.vehicles, "None or an integer in [0, 500]")
-        for name, lo in (
-            ("timesteps", 1),
-            ("n_envs", 1),
-            ("seed", 0),
-            ("eval_freq", 0),
-            ("eval_episodes", 1),
-            ("checkpoint_freq", 0),
-        ):
-            value = getattr(self, name)
-            if not _is_int(value) or value < lo:
-                raise _bad(name, value, f"an integer >= {lo}")
-            object.__setattr__(self, name, int(value))
-        for name in ("curriculum", "resume", "quiet"):
-            if not isinstance(getattr(self, name), bool):
-                raise _bad(name, getattr(self, name), "True or False")
-        if self.device not in DEVICES:
-            raise _bad("device", self.device, f"one of {DEVICES}")
-        self._check_env_config()
-
-    def _check_env_config(self) -> None:
-        cfg = self.config
-        if not isinstance(cfg, Mapping) or not all(isinstance(k, str) for k in cfg):
-            raise _bad("config", cfg, "a dict of env config keys (str) merged over the env's defaults")
-        try:
-            cfg = _json_normal(dict(cfg))
-        except (TypeError, ValueError) as exc:
-            raise _bad("config", self.config, f"a JSON-serializable dict ({exc})") from exc
-        object.__setattr__(self, "config", cfg)
-        if self.vehicles is not None and "vehicles_count" in cfg:
-            raise _bad("config", cfg, "no 'vehicles_count' key when vehicles is set (give one of them)")
-        if self.behavior is not None and "behavior" in cfg and not isinstance(cfg["behavior"], dict):
-            raise _bad(
-                "config", cfg, "a 'behavior' dict (e.g. with 'values' for fixed) or no 'behavior' when behavior is set"
-            )
-        if not self.is_tae:
-            if self.curriculum:
-                raise _bad("curriculum", True, f"False for {self.env_id} (the curriculum is TAE-Stress only)")
-            return
-        try:
-            full = validate_config(self.env_config(), _scenario(self.env_id))
-        except ValueError as exc:
-            raise ValueError(
-                f"TrainAgentConfig.config (--env-config) is not a valid {self.env_id} config: {exc}"
-            ) from exc
-        if self.curriculum and full["behavior"]["program"] not in CURRICULUM_PROGRAMS:
-            raise _bad(
-                "curriculum",
-                True,
-                f"False with behavior program {full['behavior']['program']!r} (the curriculum starts from "
-                f"{' or '.join(CURRICULUM_PROGRAMS)})",
-            )
-
-    @property
-    def is_tae(self) -> bool:
-        """Whether the env is a TAE-Stress env."""
-        return self.env_id in TAE_ENV_IDS
-
-    def env_config(self) -> dict[str, Any]:
-        """The env config passed to ``gym.make``: ``config`` plus ``vehicles`` and ``behavior`` / ``offset`` (merged
-        into a ``behavior`` dict of ``config``, e.g. one with the ``values`` of the fixed program)."""
-        cfg = copy.deepcopy(dict(self.config))
-        if self.vehicles is not None:
-            cfg["vehicles_count"] = self.vehicles
-        if self.behavior is not None:
-            spec: dict[str, Any] = {**cfg.get("behavior", {}), "program": self.behavior}
-            if self.offset is not None:
-                spec["offset"] = self.offset
-            cfg["behavior"] = spec
-        return cfg
-
-    def base_behavior(self) -> dict[str, Any] | None:
-        """The full, validated behavior spec of a TAE-Stress env (None for other envs)."""
-        if not self.is_tae:
-            return None
-        return validate_config(self.env_config(), _scenario(self.env_id))["behavior"]
-
-    def to_json(self) -> dict[str, Any]:
-        """The config as a JSON-ready dict."""
-        return _json_normal(dataclasses.asdict(self))
-
-
-def _scenario(env_id: str) -> str:
-    """``highway`` or ``merge``: the scenario of a TAE-Stress id."""
-    from gymnasium.envs.registration import load_env_creator
-
-    return load_env_creator(tae_env.ENV_IDS[env_id]).SCENARIO
-
-
-# --- wrappers -------------------------------------------------------------------------------------------------------
-def curriculum_max_offset(progress: float, final: float = CURRICULUM_FINAL_MAX_OFFSET) -> float:
-    """Largest curriculum offset (sigma) at a training progress in [0, 1]: linear from 0 to ``final``."""
-    return float(final) * float(np.clip(progress, 0.0, 1.0))
-
-
-class CurriculumWrapper(gym.Wrapper):
-    """Draws the background aggressiveness offset of every episode from U(0, max_offset(progress)).
-
-    Each ``reset`` without a ``behavior`` option injects ``options={"behavior": {"program": "sweep", "offset": o}}``
-    (keeping the base behavior's ``affected``, and its ``intention`` when it is a sweep), so the long tail of
-    aggressive drivers is reached gradually as training goes on. ``set_progress(p)`` (called through
-    ``VecEnv.env_method``, also across SubprocVecEnv processes) sets the progress p in [0, 1]; offsets come from a
-    numpy Generator seeded with ``seed``. The reset info carries ``curriculum_offset`` (sigma).
-    """
-
-    def __init__(
-        self,
-        env: gym.Env,
-        seed: int | Sequence[int],
-        *,
-        progress: float = 0.0,
-        final_max_offset: float = CURRICULUM_FINAL_MAX_OFFSET,
-        base_behavior: Mapping[str, Any] | None = None,
-    ) -> None:
-        super().__init__(env)
-        self.rng = np.random.default_rng(seed)
-        self.final_max_offset = float(final_max_offset)
-        self.progress = 0.0
-        self.set_progress(progress)
-        base = dict(base_behavior or {})
-        self._carry: dict[str, Any] = {}
-        if base.get("affected", "all") != "all":
-            self._carry["affected"] = base["affected"]
-        if base.get("program") == "sweep" and base.get("intention") is not None:
-            self._carry["intention"] = base["intention"]
-        self.last_offset: float | None = None
-
-    def set_progress(self, progress: float) -> None:
-        """Set the training progress (fraction of the run's timesteps done, clipped to [0, 1])."""
-        progress = float(progress)
-        if not math.isfinite(progress):
-            raise ValueError(f"progress = {progress!r} is not allowed; expected a finite number in [0, 1]")
-        self.progress = float(np.clip(progress, 0.0, 1.0))
-
-    def get_max_offset(self) -> float:
-        """Largest offset (sigma) drawn at the present progress."""
-        return curriculum_max_offset(self.progress, self.final_max_offset)
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
-        options = dict(options or {})
-        offset = None
-        if "behavior" not in options:
-            offset = float(self.rng.uniform(0.0, self.get_max_offset()))
-            options["behavior"] = {"program": "sweep", "offset": offset, **self._carry}
-        self.last_offset = offset
-        obs, info = self.env.reset(seed=seed, options=options)
-        info["curriculum_offset"] = offset
-        return obs, info
-
-
-class FixedSeedsWrapper(gym.Wrapper):
-    """Seeds successive episodes with ``seeds[0], seeds[1], ...`` (cyclically); ``rewind()`` starts over.
-
-    The seed passed to ``reset`` is ignored: the evaluation callback rewinds before every evaluation, so each one
-    replays the same held-out episodes. The reset info carries ``episode_seed``.
-    """
-
-    def __init__(self, env: gym.Env, seeds: Sequence[int]) -> None:
-        super().__init__(env)
-        if not seeds:
-            raise ValueError("seeds must be a non-empty list of integers")
-        self.seeds = [int(s) for s in seeds]
-        self.index = 0
-        self.used: list[int] = []
-
-    def rewind(self) -> None:
-        """The next reset uses ``seeds[0]``."""
-        self.index = 0
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
-        episode_seed = self.seeds[self.index % len(self.seeds)]
-        self.index += 1
-        self.used.append(episode_seed)
-        obs, info = self.env.reset(seed=episode_seed, options=options)
-        info["episode_seed"] = episode_seed
-        return obs, info
-
-
-def eval_seeds(episodes: int) -> list[int]:
-    """Held-out seeds of the evaluation episodes."""
-    return [EVAL_SEED_BASE + i for i in range(episodes)]
-
-
-# --- envs -----------------------------------------------------------------------------------------------------------
-def _make_env(
-    env_id: str,
-    env_config: dict[str, Any],
-    action_seed: int,
-    curriculum: dict[str, Any] | None = None,
-    seeds: list[int] | None = None,
-) -> gym.Env:
-    """One sub-env: ``gym.make(env_id, config=env_config)``, optionally curriculum- or fixed-seed-wrapped."""
-    env = gym.make(env_id, config=copy.deepcopy(env_config))
-    env.action_space.seed(action_seed)
-    if curriculum is not None:
-        env = CurriculumWrapper(env, **curriculum)
-    if seeds is not None:
-        env = FixedSeedsWrapper(env, seeds)
-    return env
-
-
-def build_vec_env(
-    config: TrainAgentConfig, *, seed: int | None = None, progress: float = 0.0, n_envs: int | None = None
-) -> VecEnv:
-    """The training VecEnv: ``VecMonitor`` over DummyVecEnv (one sub-env) or SubprocVecEnv (several).
-
-    Sub-env i is seeded with ``seed + i`` at its first reset (its action space too); ``seed`` defaults to
-    ``config.seed``. With ``config.curriculum`` each sub-env is wrapped in :class:`CurriculumWrapper` (Generator
-    seeded with ``[seed, i]``) starting at ``progress``.
-    """
-    seed = config.seed if seed is None else int(seed)
-    n = config.n_envs if n_envs is None else int(n_envs)
-    env_config = config.env_config()
-    base = config.base_behavior()
-    fns = []
-    for i in range(n):
-        cur = None
-        if config.curriculum:
-            cur = {"seed": [seed, i], "progress": progress, "base_behavior": base}
-        fns.append(functools.partial(_make_env, config.env_id, env_config, seed + i, curriculum=cur))
-    venv: VecEnv = SubprocVecEnv(fns) if n > 1 else DummyVecEnv(fns)
-    venv.seed(seed)
-    return VecMonitor(venv)
-
-
-def build_eval_env(config: TrainAgentConfig) -> VecEnv:
-    """The evaluation VecEnv: one sub-env with the configured behavior (no curriculum), episodes seeded with the
-    held-out :func:`eval_seeds`."""
-    seeds = eval_seeds(config.eval_episodes)
-    fn = functools.partial(_make_env, config.env_id, config.env_config(), EVAL_SEED_BASE, seeds=seeds)
-    return VecMonitor(DummyVecEnv([fn]))
-
-
-# --- callbacks ------------------------------------------------------------------------------------------------------
-class CurriculumCallback(BaseCallback):
-    """Sends the training progress ``num_timesteps / total_timesteps`` to the sub-envs' ``set_progress``.
-
-    Progress is sent at the start and whenever it has grown by ``min_delta`` (so SubprocVecEnv is not called
-    every step).
-    """
-
-    def __init__(self, total_timesteps: int, min_delta: float = 0.01) -> None:
-        super().__init__(verbose=0)
-        self.total_timesteps = int(total_timesteps)
-        self.min_delta = float(min_delta)
-        self.sent: float | None = None
-
-    def _progress(self) -> float:
-        return float(np.clip(self.num_timesteps / self.total_timesteps, 0.0, 1.0))
-
-    def _send(self, force: bool = False) -> None:
-        p = self._progress()
-        if force or self.sent is None or p - self.sent >= self.min_delta or (p >= 1.0 > self.sent):
-            self.training_env.env_method("set_progress", p)
-            self.sent = p
-
-    def _on_training_start(self) -> None:
-        self._send(force=True)
-
-    def _on_step(self) -> bool:
-        self._send()
-        return True
-
-
-class _FixedSeedEvalCallback(EvalCallback):
-    """``EvalCallback`` that rewinds the eval env's :class:`FixedSeedsWrapper` before every evaluation."""
-
-    def _on_step(self) -> bool:
-        if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
-            self.eval_env.env_method("rewind")
-        return super()._on_step()
-
-    def preload(self, path: Path, up_to: int) -> None:
-        """Continue the evaluation history of ``path`` (entries at or before ``up_to`` timesteps)."""
-        with np.load(path) as data:
-            keep = data["timesteps"] <= up_to
-            self.evaluations_timesteps = [int(t) for t in data["timesteps"][keep]]
-            self.evaluations_results = [list(map(float, r)) for r in data["results"][keep]]
-            self.evaluations_length = [list(map(int, r)) for r in data["ep_lengths"][keep]]
-        if self.evaluations_results:
-            self.best_mean_reward = max(float(np.mean(r)) for r in self.evaluations_results)
-            self.last_mean_reward = float(np.mean(self.evaluations_results[-1]))
-
-    def evaluate_now(self, num_timesteps: int) -> None:
-        """Run one evaluation outside the step schedule (at the end of training)."""
-        self.num_timesteps = num_timesteps
-        freq, self.eval_freq = self.eval_freq, 1
-        try:
-            self._on_step()
-        finally:
-            self.eval_freq = freq
-
-
-def _atomic_save(path: Path, save: Callable[[Any], None]) -> None:
-    """Call ``save(file)`` on a temporary file beside ``path``, then rename it onto ``path``."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as fh:
-            save(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def _atomic_write_json(path: Path, obj: Any) -> None:
-    data = (json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n").encode()
-    _atomic_save(path, lambda fh: fh.write(data))
-
-
-class _AtomicCheckpointCallback(CheckpointCallback):
-    """``CheckpointCallback`` whose files are written atomically (the replay buffer before the model)."""
-
-    def _on_step(self) -> bool:
-        if self.n_calls % self.save_freq == 0:
-            self.save_now()
-        return True
-
-    def save_now(self) -> Path:
-        """Write the checkpoint of the present timestep; returns the model path."""
-        os.makedirs(self.save_path, exist_ok=True)
-        buffer = getattr(self.model, "replay_buffer", None)
-        if self.save_replay_buffer and buffer is not None:
-            _atomic_save(Path(self._checkpoint_path("replay_buffer_", extension="pkl")), self.model.save_replay_buffer)
-        path = Path(self._checkpoint_path(extension="zip"))
-        _atomic_save(path, self.model.save)
-        return path
-
-
-class _TqdmCallback(BaseCallback):
-    """Plain-tqdm progress bar (SB3's own bar needs rich)."""
-
-    def _on_training_start(self) -> None:
-        from tqdm import tqdm
-
-        self.pbar = tqdm(total=self.locals["total_timesteps"] - self.model.num_timesteps, unit="step")
-
-    def _on_step(self) -> bool:
-        self.pbar.update(self.training_env.num_envs)
-        return True
-
-    def _on_training_end(self) -> None:
-        self.pbar.close()
-
-
-# --- run directory --------------------------------------------------------------------------------------------------
 def _versions() -> dict[str, str]:
     out = {"python": platform.python_version()}
     for dist in ("tae-stress", "stable-baselines3", "gymnasium", "highway-env", "torch", "numpy"):
@@ -651,7 +159,6 @@ def _tensorboard_available() -> bool:
     return True
 
 
-# --- training -------------------------------------------------------------------------------------------------------
 def train(config: TrainAgentConfig, *, command: str | None = None) -> dict[str, Any]:
     """Train (or, with ``config.resume``, continue) an ego policy; writes the run directory ``config.out``.
 
@@ -722,9 +229,9 @@ def train(config: TrainAgentConfig, *, command: str | None = None) -> dict[str, 
             "history": history,
         }
         config_path = out / "train_config.json"
-        _atomic_write_json(config_path, meta)
+        atomic_write_json(config_path, meta)
 
-        checkpoint = _AtomicCheckpointCallback(
+        checkpoint = AtomicCheckpointCallback(
             save_freq=max(config.checkpoint_freq // config.n_envs, 1),
             save_path=str(ckpt_dir),
             name_prefix=CHECKPOINT_PREFIX,
@@ -733,7 +240,7 @@ def train(config: TrainAgentConfig, *, command: str | None = None) -> dict[str, 
         callbacks: list[BaseCallback] = [checkpoint] if config.checkpoint_freq > 0 else []
         evaluation = None
         if eval_env is not None:
-            evaluation = _FixedSeedEvalCallback(
+            evaluation = FixedSeedEvalCallback(
                 eval_env,
                 n_eval_episodes=config.eval_episodes,
                 eval_freq=max(config.eval_freq // config.n_envs, 1),
@@ -752,7 +259,7 @@ def train(config: TrainAgentConfig, *, command: str | None = None) -> dict[str, 
             if importlib.util.find_spec("rich") is not None and importlib.util.find_spec("tqdm") is not None:
                 progress_bar = True
             elif importlib.util.find_spec("tqdm") is not None:
-                callbacks.append(_TqdmCallback())
+                callbacks.append(TqdmCallback())
 
         t_learn = time.perf_counter()
         remaining = config.timesteps - start
@@ -782,12 +289,12 @@ def train(config: TrainAgentConfig, *, command: str | None = None) -> dict[str, 
                 evaluation.init_callback(model)
             evaluation.evaluate_now(done)
         model_path = out / "model.zip"
-        _atomic_save(model_path, model.save)
+        atomic_save(model_path, model.save)
         cur_max = None
         if config.curriculum:
             cur_max = float(max(venv.env_method("get_max_offset")))
         meta["history"][-1]["end_timesteps"] = done
-        _atomic_write_json(config_path, meta)
+        atomic_write_json(config_path, meta)
     finally:
         venv.close()
         if eval_env is not None:
@@ -839,131 +346,6 @@ def load_policy(path: str | os.PathLike, env: gym.Env | VecEnv | None = None, de
         except Exception as exc:  # not this algorithm's zip
             errors.append(f"{cls.__name__}: {type(exc).__name__}: {exc}")
     raise ValueError(f"{path} is not a loadable PPO or DQN model ({'; '.join(errors)})")
-
-
-# --- command line ---------------------------------------------------------------------------------------------------
-def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add the ``train-agent`` subcommand to ``subparsers`` (it sets ``func=run_from_args``)."""
-    p = subparsers.add_parser(
-        "train-agent",
-        help="train an ego policy (PPO or DQN, stable-baselines3) in a TAE-Stress or highway-env env",
-        description="Train an ego policy with stable-baselines3 (PPO or DQN, MlpPolicy, highway-env's "
-        "hyperparameters) on the Kinematics observation. Writes OUT/model.zip (final), OUT/best_model.zip and "
-        "OUT/evaluations.npz (evaluations on held-out episodes seeded 10000, 10001, ...), OUT/checkpoints/, "
-        "OUT/train_config.json and, if tensorboard is installed, OUT/tb. Continue an interrupted or finished "
-        "run with --resume and a larger --timesteps.",
-    )
-    p.add_argument("--algo", choices=ALGOS, default="ppo", help="learning algorithm (default ppo)")
-    p.add_argument(
-        "--env",
-        default="TAE-Stress-v0",
-        help="env id: TAE-Stress-v0, TAE-Stress-Merge-v0, or a highway-env id such as highway-fast-v0 "
-        "(IDM traffic, the baseline) (default TAE-Stress-v0)",
-    )
-    p.add_argument(
-        "--behavior",
-        choices=BEHAVIOR_PROGRAMS,
-        default=None,
-        help="TAE-Stress only: behavior program of the background vehicles: sample (prior draws), encode (TAE's "
-        "most likely values), sweep (encoded plus --offset), fixed (explicit values: give "
-        '{"behavior": {"values": [...]}} in --env-config) '
-        "(default: the env's, sample)",
-    )
-    p.add_argument(
-        "--offset",
-        type=float,
-        default=None,
-        metavar="SIGMA",
-        help="sweep only: aggressiveness offset in prior sigma (+ = bolder)",
-    )
-    p.add_argument("--vehicles", type=int, default=None, metavar="N", help="background vehicles (default: the env's)")
-    p.add_argument(
-        "--timesteps",
-        type=int,
-        default=100_000,
-        metavar="N",
-        help="total env steps of the run, also with --resume (default 1e5)",
-    )
-    p.add_argument(
-        "--n-envs",
-        type=int,
-        default=1,
-        metavar="K",
-        help="parallel sub-envs: 1 = in process, K > 1 = K worker processes (default 1)",
-    )
-    p.add_argument(
-        "--seed", type=int, default=0, metavar="S", help="root seed of the model, sub-envs and curriculum (default 0)"
-    )
-    p.add_argument(
-        "--out", required=True, metavar="DIR", help="run directory (new or empty; or the run to continue with --resume)"
-    )
-    p.add_argument(
-        "--eval-freq",
-        type=int,
-        default=10_000,
-        metavar="N",
-        help="env steps between evaluations, plus one at the end; 0 = no evaluation (default 10000)",
-    )
-    p.add_argument(
-        "--eval-episodes",
-        type=int,
-        default=10,
-        metavar="N",
-        help="episodes per evaluation, always the same held-out seeds 10000+i (default 10)",
-    )
-    p.add_argument(
-        "--checkpoint-freq",
-        type=int,
-        default=10_000,
-        metavar="N",
-        help="env steps between checkpoints in OUT/checkpoints (DQN: with its replay buffer); 0 = only the "
-        "final one (default 10000)",
-    )
-    p.add_argument(
-        "--curriculum",
-        action="store_true",
-        help="TAE-Stress with behavior sample or sweep: each training episode's aggressiveness offset is drawn "
-        "from U(0, m) sigma and applied as a sweep (TAE's encoded aggressiveness plus the offset), m growing "
-        "linearly from 0 to 1.5 over the run; evaluation episodes keep --behavior",
-    )
-    p.add_argument(
-        "--env-config",
-        default=None,
-        metavar="JSON",
-        help="env config merged over the defaults: a JSON dict or a .json file, e.g. '{\"duration\": 20}'",
-    )
-    p.add_argument("--device", choices=DEVICES, default="cpu", help="torch device of the model (default cpu)")
-    p.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue the run in --out from its newest checkpoint up to --timesteps (same settings required)",
-    )
-    p.add_argument("--quiet", action="store_true", help="no progress bar or evaluation messages")
-    p.set_defaults(func=run_from_args)
-    return p
-
-
-def config_from_args(args: argparse.Namespace) -> TrainAgentConfig:
-    """The :class:`TrainAgentConfig` of parsed ``train-agent`` arguments."""
-    return TrainAgentConfig(
-        out=args.out,
-        algo=args.algo,
-        env_id=args.env,
-        behavior=args.behavior,
-        offset=args.offset,
-        vehicles=args.vehicles,
-        timesteps=args.timesteps,
-        n_envs=args.n_envs,
-        seed=args.seed,
-        eval_freq=args.eval_freq,
-        eval_episodes=args.eval_episodes,
-        checkpoint_freq=args.checkpoint_freq,
-        curriculum=args.curriculum,
-        resume=args.resume,
-        quiet=args.quiet,
-        device=args.device,
-        config=json_dict_arg(args.env_config, files=True),
-    )
 
 
 def run_from_args(args: argparse.Namespace) -> int:

@@ -14,17 +14,9 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 import tae_env  # noqa: F401  (registers the env ids)
-from agents.training import (
-    EVAL_SEED_BASE,
-    CurriculumWrapper,
-    TrainAgentConfig,
-    add_parser,
-    build_eval_env,
-    build_vec_env,
-    curriculum_max_offset,
-    load_policy,
-    train,
-)
+from agents.training import load_policy, train
+from agents.training_config import EVAL_SEED_BASE, TrainAgentConfig, add_parser
+from agents.training_envs import CurriculumWrapper, build_eval_env, build_vec_env, curriculum_max_offset
 
 #: Short, cheap episodes: 5 s at 2 Hz = 10 steps, one TAE replan every 2 s.
 FAST = {"duration": 5.0, "policy_frequency": 2, "replan_interval": 2.0}
