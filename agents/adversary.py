@@ -30,7 +30,6 @@ import sys
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -39,13 +38,16 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv
 
+from agents.adversary_config import AdversaryTrainConfig, add_parser, config_from_args
 from generators.atomic_io import atomic_path, atomic_write_json
-from tae_env.config import json_dict_arg
 
 #: Episode events summed over a run (keys of ``episode_summary()``).
 COUNTED = ("ego_collision", "ego_at_fault", "near_miss", "adversary_at_fault", "adversary_background_collisions")
 CONFIG_NAME = "adversary_config.json"
 MODEL_NAME = "model.zip"
+
+__all__ = ["AdversaryController", "AdversaryTrainConfig", "ParallelVecEnv", "add_parser", "load_adversary",
+           "run_from_args", "train_adversary"]  # fmt: skip
 
 #: PPO hyperparameters: rollouts of ``n_steps`` per agent slot, minibatches of 64, 10 epochs, learning rate 3e-4,
 #: discount 0.95 per 1 s step (a horizon of about 20 s), GAE 0.95, entropy bonus 0.01 (the MultiDiscrete action
@@ -203,49 +205,6 @@ class ParallelVecEnv(VecEnv):
 
 
 # --- training ---------------------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class AdversaryTrainConfig:
-    """A ``train-adversary`` run.
-
-    Attributes:
-        out: run directory (new or without a model.zip).
-        ego: the ego under test: ``idm``, ``keep-lane``, ``behavior-aware`` or an SB3 ``.zip``.
-        timesteps: total agent-slot steps (SB3 timesteps; one env step makes ``k * n_envs`` of them).
-        k: adversaries per env. seed: seed of the model and the envs' first resets.
-        n_envs: envs stepped in this process (each one contributes k slots).
-        n_steps: PPO rollout length per slot.
-        env_id / config: the underlying TAE-Stress env and its config.
-        reward_weights: overrides of :class:`tae_env.multi_agent.RewardWeights`.
-        log_every: timesteps between progress lines (0 = none).
-    """
-
-    out: str
-    ego: str = "idm"
-    timesteps: int = 20_000
-    k: int = 3
-    seed: int = 0
-    n_envs: int = 1
-    n_steps: int = 128
-    env_id: str = "TAE-Stress-v0"
-    config: dict = field(default_factory=dict)
-    reward_weights: dict = field(default_factory=dict)
-    log_every: int = 2000
-    quiet: bool = False
-
-    def __post_init__(self) -> None:
-        for name in ("timesteps", "k", "n_envs", "n_steps"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        if not isinstance(self.log_every, int) or self.log_every < 0:
-            raise ValueError(f"log_every must be an integer >= 0, got {self.log_every!r}")
-        if not isinstance(self.config, dict):
-            raise ValueError(f"config must be a dict of env config keys, got {type(self.config).__name__}")
-        from tae_env.multi_agent import RewardWeights
-
-        RewardWeights(**self.reward_weights)  # raises for unknown keys or bad values
-
-
 def make_env_fn(config: AdversaryTrainConfig) -> Callable[[], Any]:
     """Constructor of one adversary env of a run."""
     from tae_env.multi_agent import parallel_env
@@ -394,70 +353,9 @@ class AdversaryController:
 
 
 # --- command line -----------------------------------------------------------------------------------------------------
-def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add the ``train-adversary`` subcommand to ``subparsers`` (it sets ``func=run_from_args``)."""
-    from tae_env.multi_agent import RewardWeights
-
-    defaults = RewardWeights()
-    p = subparsers.add_parser(
-        "train-adversary",
-        help="train adversarial TAE behaviors (parameter-shared PPO) against a fixed ego policy",
-        description="Train one PPO policy (stable-baselines3, shared by all agents) that steers the aggressiveness "
-        "and intention of the K TAE vehicles nearest the ego (the PettingZoo env tae_env.multi_agent) against a "
-        "fixed ego. Reward: + ego-at-fault collisions and near misses, - adversary-at-fault collisions, "
-        "background collisions, off-road, and a realism cost (negative log prior density of the chosen latents). "
-        "Writes OUT/model.zip and OUT/adversary_config.json; prints progress lines.",
-    )
-    p.add_argument("--ego", default="idm", help="ego under test: idm, keep-lane, behavior-aware or an SB3 .zip")
-    p.add_argument("--timesteps", type=int, default=20_000, metavar="N", help="agent-slot steps (default 20000)")
-    p.add_argument("--k", type=int, default=3, metavar="K", help="adversaries: the K TAE vehicles nearest the ego")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the model and the envs (default 0)")
-    p.add_argument("--out", required=True, metavar="DIR", help="run directory (new, or without model.zip)")
-    p.add_argument("--n-envs", type=int, default=1, metavar="E", help="envs stepped in process (default 1)")
-    p.add_argument("--n-steps", type=int, default=128, metavar="T", help="PPO rollout steps per slot (default 128)")
-    p.add_argument(
-        "--env", default="TAE-Stress-v0", help="underlying env: TAE-Stress-v0 or TAE-Stress-Merge-v0 (default v0)"
-    )
-    p.add_argument(
-        "--env-config", default=None, metavar="JSON", help="env config as JSON, e.g. '{\"vehicles_count\": 20}'"
-    )
-    p.add_argument(
-        "--realism-weight",
-        type=float,
-        default=defaults.realism,
-        help=f"weight of the realism cost per step (default {defaults.realism})",
-    )
-    p.add_argument(
-        "--reward-weights",
-        default=None,
-        metavar="JSON",
-        help="other reward weights as JSON, keys among ego_at_fault, near_miss, adversary_at_fault, "
-        "background_collision, offroad, proximity (a dense shaping term, 0 by default), e.g. '{\"proximity\": 0.05}'",
-    )
-    p.add_argument("--log-every", type=int, default=2000, metavar="N", help="timesteps between progress lines")
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
-    p.set_defaults(func=run_from_args)
-    return p
-
-
 def run_from_args(args: argparse.Namespace) -> int:
     """Run ``train-adversary`` and print a summary; returns 0 (bad settings raise ``ValueError``)."""
-    weights = json_dict_arg(args.reward_weights, "--reward-weights")
-    weights["realism"] = args.realism_weight
-    config = AdversaryTrainConfig(
-        out=args.out,
-        ego=args.ego,
-        timesteps=args.timesteps,
-        k=args.k,
-        seed=args.seed,
-        n_envs=args.n_envs,
-        n_steps=args.n_steps,
-        env_id=args.env,
-        config=json_dict_arg(args.env_config, "--env-config"),
-        reward_weights=weights,
-        log_every=args.log_every,
-        quiet=args.quiet,
-    )
+    config = config_from_args(args)
     command = shlex.join(["tae-stress", *sys.argv[1:]])
     result = train_adversary(config, command=command)
     c = result["training_episodes"]
