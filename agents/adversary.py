@@ -22,9 +22,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.metadata
 import json
-import platform
 import shlex
 import sys
 import time
@@ -39,6 +37,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv
 
 from agents.adversary_config import AdversaryTrainConfig, add_parser, config_from_args
+from agents.package_versions import TRAINING_DISTRIBUTIONS, installed_versions
 from generators.atomic_io import atomic_path, atomic_write_json
 
 #: Episode events summed over a run (keys of ``episode_summary()``).
@@ -221,16 +220,6 @@ def make_env_fn(config: AdversaryTrainConfig) -> Callable[[], Any]:
     return make
 
 
-def _versions() -> dict[str, str]:
-    out = {"python": platform.python_version()}
-    for dist in ("tae-stress", "stable-baselines3", "pettingzoo", "gymnasium", "highway-env", "torch", "numpy"):
-        try:
-            out[dist] = importlib.metadata.version(dist)
-        except importlib.metadata.PackageNotFoundError:
-            out[dist] = "not installed"
-    return out
-
-
 def episode_counts(log: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Counts over env episode summaries (:data:`COUNTED`) and their mean realism cost and aggressiveness."""
     n = len(log)
@@ -317,7 +306,7 @@ def train_adversary(config: AdversaryTrainConfig, *, command: str | None = None)
         "reward_weights": dataclasses.asdict(RewardWeights(**config.reward_weights)),
         "ppo": {**kwargs, "n_steps": config.n_steps, "policy": "MlpPolicy"},
         "slots": vec.num_envs,
-        "versions": _versions(),
+        "versions": installed_versions((*TRAINING_DISTRIBUTIONS, "pettingzoo")),
         "command": command,
         "result": result,
     }

@@ -23,7 +23,6 @@ import importlib.metadata
 import importlib.util
 import json
 import os
-import platform
 import re
 import shlex
 import sys
@@ -40,6 +39,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import VecEnv
 
+from agents.package_versions import installed_versions
 from agents.training_callbacks import (
     AtomicCheckpointCallback,
     CurriculumCallback,
@@ -63,16 +63,6 @@ __all__ = ["ALGO_CLASSES", "TrainAgentConfig", "add_parser", "load_policy", "run
 CHECKPOINT_PREFIX = "rl_model"
 _CHECKPOINT_RE = re.compile(rf"^{CHECKPOINT_PREFIX}_(\d+)_steps\.zip$")
 ALGO_CLASSES: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "dqn": DQN}
-
-
-def _versions() -> dict[str, str]:
-    out = {"python": platform.python_version()}
-    for dist in ("tae-stress", "stable-baselines3", "gymnasium", "highway-env", "torch", "numpy"):
-        try:
-            out[dist] = importlib.metadata.version(dist)
-        except importlib.metadata.PackageNotFoundError:
-            out[dist] = "not installed"
-    return out
 
 
 def _checkpoints(directory: Path) -> list[tuple[int, Path]]:
@@ -225,7 +215,7 @@ def train(config: TrainAgentConfig, *, command: str | None = None) -> dict[str, 
             "command": command,
             "hyperparameters": HYPERPARAMETERS[config.algo],
             "eval_seeds": eval_seeds(config.eval_episodes),
-            "versions": _versions(),
+            "versions": installed_versions(),
             "history": history,
         }
         config_path = out / "train_config.json"
