@@ -11,7 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from generators.atomic_io import atomic_write_json
+from generators.atomic_io import atomic_write_json, json_safe
 
 
 def header(name: str, argv: list[str] | None) -> dict:
@@ -25,8 +25,9 @@ def header(name: str, argv: list[str] | None) -> dict:
 
 
 def publish(result: dict, json_path: str | None) -> None:
-    """Print the result as JSON and, if asked, write it atomically to ``json_path``."""
-    print(json.dumps(result, indent=2))
+    """Print the result as JSON and, if asked, write it atomically to ``json_path`` (both under the JSON policy
+    of :mod:`generators.atomic_io`)."""
+    print(json.dumps(json_safe(result), indent=2, allow_nan=False))
     if json_path:
         atomic_write_json(Path(json_path), result)
 
