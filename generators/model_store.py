@@ -1,4 +1,10 @@
-"""The default TAE checkpoint shipped inside the package, and ``load()``."""
+"""The default TAE checkpoint shipped inside the package, and ``load()``.
+
+Only the default checkpoint ships. The defaults of earlier packages stay in git history; to rerun a result made
+with one, write it out of a commit that still holds it, for example
+``git show a90defe:generators/data/tae_0.2.0.safetensors > tae_0.2.0.safetensors`` (or ``tae_0.1.0``), and pass
+that file as the env config key ``checkpoint``.
+"""
 
 from __future__ import annotations
 
@@ -6,21 +12,11 @@ from importlib import resources
 from pathlib import Path
 
 DEFAULT_CHECKPOINT = "data/tae_default.safetensors"
-# the default checkpoints of earlier packages, kept so that results stored with them can be rerun
-# (``config={"checkpoint": str(previous_checkpoint_path("0.2.0"))}``)
-PREVIOUS_CHECKPOINTS = {"0.1.0": "data/tae_0.1.0.safetensors", "0.2.0": "data/tae_0.2.0.safetensors"}
 
 
 def default_checkpoint_path() -> Path:
     """Path of the bundled default checkpoint."""
     return Path(str(resources.files("generators").joinpath(DEFAULT_CHECKPOINT)))
-
-
-def previous_checkpoint_path(version: str) -> Path:
-    """Path of the default checkpoint that package ``version`` shipped (see ``PREVIOUS_CHECKPOINTS``)."""
-    if version not in PREVIOUS_CHECKPOINTS:
-        raise ValueError(f"no kept checkpoint of package version {version!r}; kept: {sorted(PREVIOUS_CHECKPOINTS)}")
-    return Path(str(resources.files("generators").joinpath(PREVIOUS_CHECKPOINTS[version])))
 
 
 def checkpoint_identity(path: str | Path | None = None) -> dict[str, str]:
@@ -29,7 +25,9 @@ def checkpoint_identity(path: str | Path | None = None) -> dict[str, str]:
 
     path = Path(path or default_checkpoint_path())
     if not path.is_file():
-        raise ValueError(f"checkpoint {str(path)!r} does not exist")
+        raise ValueError(
+            f"checkpoint {str(path)!r} does not exist; pass an existing .safetensors file, or None for the bundled one"
+        )
     return {"path": str(path), "sha256": file_sha256(path)}
 
 

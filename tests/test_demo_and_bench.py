@@ -151,16 +151,18 @@ def test_closed_loop_benchmark_drives_traffic_with_the_given_checkpoint(tmp_path
     import json
 
     from benchmarks import closed_loop
+    from generators.checkpoint import load_checkpoint, save_checkpoint
     from generators.dataset import file_sha256
-    from generators.model_store import previous_checkpoint_path
+    from generators.model_store import default_checkpoint_path
 
-    older = previous_checkpoint_path("0.1.0")
+    model, meta = load_checkpoint(default_checkpoint_path())
+    older = save_checkpoint(model, tmp_path / "relabelled.safetensors", {**meta, "package_version": "0.0.1"})
     out = tmp_path / "realism.json"
     argv = ["realism", "--episodes", "1", "--workers", "1", "--checkpoint", str(older), "--json", str(out)]
     assert closed_loop.main(argv) == 0
     result = json.loads(out.read_text())
     assert result["checkpoint"] == {"path": str(older), "sha256": file_sha256(older)}
-    assert closed_loop._ENV[1].model_metadata["package_version"] == "0.1.0"  # the env really loaded that file
+    assert closed_loop._ENV[1].model_metadata["package_version"] == "0.0.1"  # the env really loaded that file
     assert result["episodes"] == 1 and 0.0 < result["tae_control_share"] <= 1.0
 
 

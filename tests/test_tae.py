@@ -336,26 +336,3 @@ def test_bundled_checkpoint_loads_offline_and_predicts(batch):
     modes, probs = tae.predict(b, k=6)
     assert bool(torch.isfinite(modes).all()) and torch.allclose(probs.sum(-1), torch.ones(len(probs)), atol=1e-5)
     assert bool((tae.encode(b)["headway_s"] > 0).all())
-
-
-def test_previous_default_checkpoint_is_kept_and_identified():
-    import hashlib
-
-    from generators.model_store import checkpoint_identity, default_checkpoint_path, previous_checkpoint_path
-
-    # the sha256 prefixes the README quotes (0.2.0's file was trained before the version number moved on)
-    for version, sha_prefix in (("0.1.0", "d0838090"), ("0.2.0", "db6be3c1")):
-        old = previous_checkpoint_path(version)
-        model, meta = load_checkpoint(old)
-        assert meta["package_version"] == "0.1.0" and model.cfg.variant == "tae"
-        ident = checkpoint_identity(old)
-        assert ident["sha256"] == hashlib.sha256(old.read_bytes()).hexdigest()
-        assert ident["sha256"].startswith(sha_prefix)
-        assert checkpoint_identity()["sha256"] != ident["sha256"]
-    assert checkpoint_identity()["path"] == str(default_checkpoint_path())
-    total = sum(p.stat().st_size for p in default_checkpoint_path().parent.glob("*.safetensors"))
-    assert total <= 5 * 1024 * 1024
-    with pytest.raises(ValueError, match="kept: \\['0.1.0', '0.2.0'\\]"):
-        previous_checkpoint_path("0.0.9")
-    with pytest.raises(ValueError, match="does not exist"):
-        checkpoint_identity("/nonexistent/tae.safetensors")
