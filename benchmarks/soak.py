@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import gc
 import os
-import platform
 import resource
 import sys
 import time
@@ -27,11 +26,14 @@ from typing import Any
 
 import gymnasium as gym
 
+from benchmarks.report import header
 from generators.atomic_io import atomic_write_json
 
 DEFAULT_ENV = "TAE-Stress-v0"
 DEFAULT_STEPS = 100_000
 DEFAULT_JSON = "benchmarks/results/soak.json"
+#: Share of the steps run before the first memory sample.
+DEFAULT_WARMUP_FRACTION = 0.05
 #: Acceptance goal: resident memory at the end at most this many percent above the sample after warm-up.
 RSS_GROWTH_GOAL_PERCENT = 5.0
 #: At most this many exceptions keep their traceback in the result (all are counted).
@@ -69,7 +71,7 @@ def check_settings(steps: int, warmup_fraction: float) -> None:
 def soak(
     steps: int = DEFAULT_STEPS,
     seed: int = 0,
-    warmup_fraction: float = 0.05,
+    warmup_fraction: float = DEFAULT_WARMUP_FRACTION,
     env_id: str = DEFAULT_ENV,
     make_env: Callable[[], gym.Env] | None = None,
     progress: bool = True,
@@ -152,13 +154,12 @@ def describe_run(argv: list[str] | None) -> dict[str, Any]:
     default config drives), machine, date (UTC)."""
     from generators.model_store import checkpoint_identity
 
-    args = sys.argv[1:] if argv is None else argv
+    described = header("soak", argv)  # benchmark, command, machine
+    described["command"] = described["command"].strip()
     return {
-        "benchmark": "soak",
-        "command": " ".join(["python -m benchmarks.soak", *args]).strip(),
+        **described,
         "package_version": metadata.version("tae-stress"),
         "checkpoint": checkpoint_identity(),
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
 
@@ -192,12 +193,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--steps", type=int, default=DEFAULT_STEPS, help=f"env steps (default {DEFAULT_STEPS})")
     parser.add_argument("--seed", type=int, default=0, help="seed of the actions and of the first reset (default 0)")
-    parser.add_argument(
-        "--warmup-fraction",
-        type=float,
-        default=0.05,
-        help="share of the steps before the first memory sample (default 0.05)",
-    )
+    warmup_help = f"share of the steps before the first memory sample (default {DEFAULT_WARMUP_FRACTION})"
+    parser.add_argument("--warmup-fraction", type=float, default=DEFAULT_WARMUP_FRACTION, help=warmup_help)
     parser.add_argument("--env", default=DEFAULT_ENV, help=f"Gymnasium id, default config ({DEFAULT_ENV})")
     parser.add_argument("--json", default=DEFAULT_JSON, help=f"result file, written atomically ({DEFAULT_JSON})")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
