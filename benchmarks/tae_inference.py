@@ -171,19 +171,19 @@ def main(argv: list[str] | None = None) -> int:
             model, s["states"], s["mask"], s["sizes"], s["lane_nodes"], s["lane_rel"], targets, lane_feats=lane_feats
         )
         z = model.encode_features(x, lead)
-        return model.decode(z, x, lead)
+        return model.decode(z, x, lead, rollout="numba")
 
     with torch.inference_mode():
         cached = encode_lane_graph(model, s["lane_nodes"], s["lane_rel"])
 
     def per_window():
-        return model(win)
+        return model(win, rollout="numba")
 
     singles = [{k: v[i : i + 1] for k, v in win.items()} for i in range(win["target_hist"].shape[0])]
 
     def per_agent():
         for b in singles:
-            model(b)
+            model(b, rollout="numba")
 
     replan = replan_ms(model, args.agents, rounds=max(args.repeats // 10, 20))
     with torch.inference_mode():

@@ -74,7 +74,7 @@ class TAEModel:
         ``latents`` may give any of ``z_int`` [B, 3], ``u`` [B, 1], ``z_gauss`` [B, 6]; the others are encoded."""
         z = {k: encoded[k] for k in ("z_int", "u", "z_gauss")}
         z.update(latents or {})
-        return self.model.decode(z, encoded["x"], encoded["lead"])
+        return self.model.decode(z, encoded["x"], encoded["lead"], rollout="numba")
 
     @torch.no_grad()
     def predict(self, batch: dict[str, torch.Tensor], k: int = 6) -> tuple[torch.Tensor, torch.Tensor]:
@@ -83,7 +83,7 @@ class TAEModel:
             raise ValueError(f"k must be within [1, {len(BEHAVIOR_NAMES)}], got {k}")
         enc = self.encode(batch)
         lat = candidate_latents(self.model, enc)
-        trajs = decode_latent_sets(self.model, enc, lat)
+        trajs = decode_latent_sets(self.model, enc, lat, rollout="numba")
         flat = torch.cat([lat["z_int"], lat["u"], lat["z_gauss"]], dim=-1)
         probs = torch.softmax(self.model.mode_scores(enc["x"], trajs, flat), dim=-1)
         top = probs.topk(k, dim=-1)
@@ -129,5 +129,5 @@ class TAEModel:
         """The paper's six trajectories per agent: most likely, aggressive (+1.5 sigma), conservative (-1.5 sigma),
         left, right, forward. Each [B, 30, 2]."""
         enc = self.encode(batch)
-        trajs = decode_latent_sets(self.model, enc, candidate_latents(self.model, enc))
+        trajs = decode_latent_sets(self.model, enc, candidate_latents(self.model, enc), rollout="numba")
         return {name: trajs[:, i] for i, name in enumerate(BEHAVIOR_NAMES)}

@@ -17,16 +17,25 @@ import numpy as np
 import scipy.linalg.cython_blas  # noqa: F401 - the BLAS numba's products call, loaded now so thread limits see it
 import torch
 
-from generators.tae import DT_S, LEADER_LATERAL_M, NO_LEADER_GAP_M, POS_SCALE_M, SPEED_SCALE_MPS, SUBSTEP_S, TAE
+from generators.car_following import DT_S, MIN_GAP_M, SUBSTEP_S, follow_leader, sample_times
+from generators.tae import LEADER_LATERAL_M, NO_LEADER_GAP_M, POS_SCALE_M, SPEED_SCALE_MPS, TAE
 
 GROUP_NORM_EPS = 1e-5
-#: Car-following rollout constant of :func:`generators.tae.car_following_rollout` (its default).
-MIN_GAP_M = 7.0
 
 #: Compiled with IEEE semantics for NaN and inf (the kernels use both) but free to reorder sums, so that loops
 #: over channels vectorize. The kernels hold the GIL: a model's scratch buffers are shared by its calls, so two
 #: threads must not run one model at once.
-_jit = numba.njit(cache=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
+FASTMATH_FLAGS = {"reassoc", "contract", "nsz", "arcp"}
+_jit = numba.njit(cache=True, fastmath=FASTMATH_FLAGS)
+#: The car-following kernel and its sampling grid, compiled from the source of
+#: :func:`generators.car_following.follow_leader` (one implementation of the law for inference) with the flags
+#: above, for the decoder below, whose numbers they keep. Not cached: numba's cache key ignores the fastmath flags,
+#: so a cached copy would be mistaken for the IEEE one. The decoder's own cache holds them compiled in, and numba
+#: invalidates it when this file changes, not when car_following.py does: after editing the law there, delete
+#: generators/__pycache__/cpu_inference*.nb[ci] (or touch this file).
+_jit_fast_uncached = numba.njit(cache=False, fastmath=FASTMATH_FLAGS)
+_follow_leader = _jit_fast_uncached(follow_leader.py_func)
+_sample_times = _jit_fast_uncached(sample_times.py_func)
 
 
 def _np(t: torch.Tensor) -> np.ndarray:
@@ -430,15 +439,9 @@ def _decode(
     out = np.empty((b_count, f, 2))
     v_desired = np.empty(b_count, np.float32)
     finite = np.ones(b_count, np.bool_)
-    horizon = f * DT_S
-    h = horizon / n_sub
+    h = f * DT_S / n_sub
     coarse = np.empty(n_sub + 1)
-    lo = np.empty(f, np.int64)
-    frac = np.empty(f)
-    for j in range(f):
-        t = (j + 1) * DT_S / h
-        lo[j] = min(int(np.floor(t)), n_sub - 1)
-        frac[j] = t - lo[j]
+    lo, frac = _sample_times(f, n_sub, h)
     for b in range(b_count):
         decoded = np.float32(lead[b, 3] + np.float32(speed_margin) + np.float32(5.0) * np.tanh(raw[b, 2 * f]))
         vd = decoded if np.isnan(v_given[b]) else np.float32(v_given[b])
@@ -447,28 +450,10 @@ def _decode(
         relax = max(np.float64(relax), h)
         brake_relax = min(relax, braking_relax) if braking_relax > 0 else relax
         tau = np.float64(np.exp(np.float32(mu) + np.float32(sigma) * u[b]))
-        v = max(np.float64(lead[b, 3]), 0.0)
-        gap = np.float64(lead[b, 0])
-        lead_step = np.float64(lead[b, 1]) * h
-        x = 0.0
-        coarse[0] = 0.0
-        for i in range(n_sub):
-            v_opt = min(np.float64(vd), max(gap, MIN_GAP_M) / tau)
-            dv = v_opt - v
-            if dv > 0:
-                acc = dv / relax
-            elif urgency_power > 0:
-                acc = dv / max(brake_relax * min(max(v_opt / max(v, 1e-3), 0.0), 1.0) ** urgency_power, h)
-            else:
-                acc = dv / brake_relax
-            limit = 3.0 if acc > 0 else 8.0  # soft limits: 3 tanh(a / 3) accelerating, 8 tanh(a / 8) braking
-            acc = limit * np.tanh(acc / limit)
-            v_next = max(v + acc * h, 0.0)
-            step = 0.5 * (v + v_next) * h
-            x = x + step
-            coarse[i + 1] = x
-            gap = gap + lead_step - step
-            v = v_next
+        _follow_leader(
+            np.float64(lead[b, 3]), np.float64(lead[b, 0]), np.float64(lead[b, 1]), tau, np.float64(vd), relax,
+            brake_relax, n_sub, h, MIN_GAP_M, urgency_power, coarse,
+        )  # fmt: skip
         ox = origin[b, 0]
         oy = origin[b, 1]
         for j in range(f):

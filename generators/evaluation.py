@@ -69,12 +69,12 @@ def run_model(model: TAE, data: dict[str, torch.Tensor], batch_size: int = 1024,
     n = data["target_fut"].shape[0]
     for s in range(0, n, batch_size):
         b = {k: v[s : s + batch_size] for k, v in data.items()}
-        out = model(model_inputs(b))
+        out = model(model_inputs(b), rollout="numba")
         lat = candidate_latents(model, out, gen)
-        cands = decode_latent_sets(model, out, lat)
+        cands = decode_latent_sets(model, out, lat, rollout="numba")
         rec = {"cands": cands, "most_likely": cands[:, 0], "generated": cands}
         if not model.vanilla:
-            rec["generated"] = decode_latent_sets(model, out, generation_latents(model, out, gen))
+            rec["generated"] = decode_latent_sets(model, out, generation_latents(model, out, gen), rollout="numba")
             rec.update(int_logits=out["int_logits"], tau=out["tau"][:, 0], u=out["u"][:, 0])
             rec["has_leader"] = out["lead"]["has"]
         for k, v in rec.items():
@@ -129,7 +129,7 @@ def controllability(model: TAE, data: dict[str, torch.Tensor], max_windows: int 
     model.eval()
     n = min(max_windows, data["target_fut"].shape[0])
     b = {k: v[:n] for k, v in data.items()}
-    out = model(model_inputs(b))
+    out = model(model_inputs(b), rollout="numba")
     lead = out["lead"]
     offsets = torch.tensor(SWEEP_OFFSETS)
     k = len(SWEEP_OFFSETS)
@@ -139,7 +139,7 @@ def controllability(model: TAE, data: dict[str, torch.Tensor], max_windows: int 
         "u": (out["u"] - offsets.view(1, -1)).unsqueeze(-1),  # score offset s -> u - s
         "z_gauss": out["z_gauss"].unsqueeze(1).expand(-1, k, -1),
     }
-    trajs = decode_latent_sets(model, out, lat)  # [n, k, F, 2]
+    trajs = decode_latent_sets(model, out, lat, rollout="numba")  # [n, k, F, 2]
     horizon = trajs.shape[2] * 0.1
     lead_end = lead["gap"].unsqueeze(1) + lead["speed"].unsqueeze(1) * horizon
     gap_end = (lead_end - trajs[:, :, -1, 0]).numpy()
@@ -165,7 +165,7 @@ def controllability(model: TAE, data: dict[str, torch.Tensor], max_windows: int 
             "u": out["u"].unsqueeze(1),
             "z_gauss": out["z_gauss"].unsqueeze(1),
         }
-        lat_end = decode_latent_sets(model, out, latf)[:, 0, -1, 1]
+        lat_end = decode_latent_sets(model, out, latf, rollout="numba")[:, 0, -1, 1]
         ok = (sign * lat_end >= LATERAL_COMMAND_M) & feasible
         forced[name] = {
             "feasible_windows": int(feasible.sum()),

@@ -29,16 +29,15 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as fnn
 
+from generators.car_following import DT_S, SUBSTEP_S, car_following_rollout
+
 N_INTENTIONS = 3
 POS_SCALE_M = 50.0
 SPEED_SCALE_MPS = 30.0
-DT_S = 0.1
-SUBSTEP_S = 0.3  # s, integration step of the car-following rollout
 VARIANTS = ("tae", "vanilla")
 #: A neighbour counts as the leader if it is ahead and within this lateral distance (m) at the present frame.
 LEADER_LATERAL_M = 1.8
@@ -387,110 +386,6 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-def car_following_rollout(
-    v_now: torch.Tensor,
-    gap_now: torch.Tensor,
-    lead_speed: torch.Tensor,
-    tau: torch.Tensor,
-    v_desired: torch.Tensor,
-    relax_s: torch.Tensor,
-    steps: int,
-    min_gap_m: float = 7.0,
-    substep_s: float = SUBSTEP_S,
-    braking_relax_s: float = 0.0,
-    braking_urgency_power: float = 0.0,
-) -> torch.Tensor:
-    """Longitudinal positions [B, steps] (m from now, every 0.1 s) of a follower under an optimal-velocity law.
-
-    The follower relaxes within ``relax_s`` seconds toward ``min(v_desired, gap / tau)`` (with ``gap`` the
-    front-to-front distance, floored at ``min_gap_m``), the speed at which its time headway would be ``tau`` (s):
-    steady following has exactly the headway of the aggressiveness latent, and a shorter ``tau`` never gives less
-    progress. Slowing down, it relaxes within at most ``braking_relax_s`` seconds (0 = ``relax_s`` either way).
-    The leader keeps its speed. Integrated with ``substep_s`` steps (semi-implicit in v, exact positions
-    for piecewise-constant acceleration) and sampled at 0.1 s by linear interpolation. Inputs are [B]; differentiable.
-    """
-    horizon = steps * DT_S
-    n_sub = int(round(horizon / substep_s))
-    h = horizon / n_sub
-    relax = relax_s.clamp(min=h)
-    brake_relax = relax.clamp(max=braking_relax_s) if braking_relax_s > 0 else relax
-    if not torch.is_grad_enabled() and not torch.jit.is_tracing():  # inference: the same law in numpy, faster on CPU
-        arrays = (v_now, gap_now, lead_speed, tau, v_desired, relax, brake_relax)
-        out = _car_following_numpy(
-            *(a.detach().cpu().numpy().astype(np.float64) for a in arrays),
-            steps,
-            n_sub,
-            h,
-            min_gap_m,
-            braking_urgency_power,
-        )
-        return torch.as_tensor(out, dtype=v_now.dtype, device=v_now.device)
-    v = v_now.clamp(min=0.0)
-    gap = gap_now
-    x = torch.zeros_like(v_now)
-    xs = [x]
-    for _ in range(n_sub):
-        v_opt = torch.minimum(v_desired, gap.clamp(min=min_gap_m) / tau)
-        dv = v_opt - v
-        braking = brake_relax
-        if braking_urgency_power > 0:
-            ratio = (v_opt / v.clamp(min=1e-3)).clamp(min=0.0, max=1.0)
-            braking = (brake_relax * ratio**braking_urgency_power).clamp(min=h)
-        acc = dv / torch.where(dv > 0, relax, braking)
-        acc = torch.where(acc > 0, 3.0 * torch.tanh(acc / 3.0), 8.0 * torch.tanh(acc / 8.0))  # soft limits, m/s^2
-        v_next = (v + acc * h).clamp(min=0.0)
-        step = 0.5 * (v + v_next) * h
-        x = x + step
-        gap = gap + lead_speed * h - step
-        v = v_next
-        xs.append(x)
-    coarse = torch.stack(xs, dim=1)  # [B, n_sub + 1] at 0, h, 2h, ...
-    t = torch.arange(1, steps + 1, dtype=v_now.dtype, device=v_now.device) * DT_S / h
-    lo = t.floor().long().clamp(max=n_sub - 1)
-    frac = (t - lo.to(t.dtype)).view(1, -1)
-    return coarse[:, lo] * (1 - frac) + coarse[:, lo + 1] * frac
-
-
-def _car_following_numpy(
-    v_now: np.ndarray,
-    gap: np.ndarray,
-    lead_speed: np.ndarray,
-    tau: np.ndarray,
-    v_desired: np.ndarray,
-    relax: np.ndarray,
-    brake_relax: np.ndarray,
-    steps: int,
-    n_sub: int,
-    h: float,
-    min_gap_m: float,
-    urgency_power: float = 0.0,
-) -> np.ndarray:
-    """Numpy twin of :func:`car_following_rollout`'s loop (same law and integration) -> [B, steps]."""
-    v = np.maximum(v_now, 0.0)
-    coarse = np.zeros((len(v), n_sub + 1))  # [B, n_sub + 1] positions at 0, h, 2h, ...
-    x = coarse[:, 0]
-    lead_step = lead_speed * h
-    for i in range(n_sub):
-        v_opt = np.minimum(v_desired, np.maximum(gap, min_gap_m) / tau)
-        dv = v_opt - v
-        braking = brake_relax
-        if urgency_power > 0:
-            braking = np.maximum(brake_relax * np.clip(v_opt / np.maximum(v, 1e-3), 0.0, 1.0) ** urgency_power, h)
-        acc = dv / np.where(dv > 0, relax, braking)
-        limit = np.where(acc > 0, 3.0, 8.0)  # soft limits: 3 tanh(a / 3) accelerating, 8 tanh(a / 8) braking
-        acc = limit * np.tanh(acc / limit)
-        v_next = np.maximum(v + acc * h, 0.0)
-        step = 0.5 * (v + v_next) * h
-        x = x + step
-        coarse[:, i + 1] = x
-        gap = gap + lead_step - step
-        v = v_next
-    t = np.arange(1, steps + 1) * DT_S / h
-    lo = np.minimum(np.floor(t).astype(np.int64), n_sub - 1)
-    frac = (t - lo)[None, :]
-    return coarse[:, lo] * (1 - frac) + coarse[:, lo + 1] * frac
-
-
 class TAE(nn.Module):
     """The full model: feature extractor, multi-head encoder, three discriminators, decoder and mode classifier."""
 
@@ -565,10 +460,14 @@ class TAE(nn.Module):
         latents: dict[str, torch.Tensor],
         x: torch.Tensor,
         lead: dict[str, torch.Tensor],
+        rollout: str = "torch",
     ) -> torch.Tensor:
         """Latents (``z_int`` [B, 3], ``u`` [B, 1], ``z_gauss`` [B, G]), context x [B, D] and the leader state (see
-        :func:`leader_state`) -> future positions [B, F, 2] (m, relative to the present position)."""
-        return self.decode_with_speed(latents, x, lead)[0]
+        :func:`leader_state`) -> future positions [B, F, 2] (m, relative to the present position).
+
+        ``rollout``: the car-following rollout's implementation, ``"torch"`` (differentiable: training) or
+        ``"numba"`` (the float64 inference kernel); see :func:`generators.car_following.car_following_rollout`."""
+        return self.decode_with_speed(latents, x, lead, rollout=rollout)[0]
 
     def decode_with_speed(
         self,
@@ -577,13 +476,14 @@ class TAE(nn.Module):
         lead: dict[str, torch.Tensor],
         v_desired: torch.Tensor | None = None,
         terms=None,
+        rollout: str = "torch",
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """As :meth:`decode`, also returning the desired speed [B] (m/s) of the car-following rollout.
 
         ``v_desired`` [B] (m/s), if given, replaces the decoded desired speed where it is not NaN (closed loop
         keeps a driver's desired speed for the episode; the decoded one is relative to the present speed). The
         vanilla variant has no rollout and returns its present speed. ``terms``: a callable computing
-        :meth:`decoder_terms` (e.g. a traced one; default the method itself).
+        :meth:`decoder_terms` (e.g. a traced one; default the method itself). ``rollout``: as in :meth:`decode`.
         """
         cfg = self.cfg
         v0 = lead["v0"]
@@ -607,6 +507,7 @@ class TAE(nn.Module):
             cfg.future_steps,
             braking_relax_s=cfg.braking_relax_s,
             braking_urgency_power=cfg.braking_urgency_power,
+            rollout=rollout,
         )
         return torch.stack([long, lat], dim=-1) + res, v_desired
 
@@ -638,16 +539,18 @@ class TAE(nn.Module):
         lat = v0[:, 1:2] * t.view(1, -1)
         return res, tau, v_desired, relax, lat
 
-    def forward(self, batch: dict[str, torch.Tensor], decode: bool = True) -> dict[str, torch.Tensor]:
+    def forward(
+        self, batch: dict[str, torch.Tensor], decode: bool = True, rollout: str = "torch"
+    ) -> dict[str, torch.Tensor]:
         """Encode and reconstruct: the latents plus ``x`` [B, D], ``lead`` (leader state) and, if ``decode``,
-        ``traj`` [B, F, 2] (m)."""
+        ``traj`` [B, F, 2] (m; ``rollout`` as in :meth:`decode`)."""
         lead = leader_state(batch)
         x = self.features(batch, lead)
         z = self.encode_features(x, lead)
         z["x"] = x
         z["lead"] = lead
         if decode:
-            z["traj"] = self.decode(z, x, lead)
+            z["traj"] = self.decode(z, x, lead, rollout=rollout)
         return z
 
     def mode_scores(self, x: torch.Tensor, trajs: torch.Tensor, latents: torch.Tensor) -> torch.Tensor:

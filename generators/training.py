@@ -186,13 +186,15 @@ def _repeat(t: torch.Tensor, k: int) -> torch.Tensor:
     return t.unsqueeze(1).expand(t.shape[0], k, *t.shape[1:]).reshape(t.shape[0] * k, *t.shape[1:])
 
 
-def decode_latent_sets(model: TAE, z: dict[str, torch.Tensor], latents: dict[str, torch.Tensor]) -> torch.Tensor:
+def decode_latent_sets(
+    model: TAE, z: dict[str, torch.Tensor], latents: dict[str, torch.Tensor], rollout: str = "torch"
+) -> torch.Tensor:
     """Decode K latent sets per agent: ``latents`` has [B, K, ...] tensors; ``z`` is the output of
-    ``TAE.forward`` (for x and the leader state). Returns [B, K, F, 2] (m)."""
+    ``TAE.forward`` (for x and the leader state). Returns [B, K, F, 2] (m); ``rollout`` as in :meth:`TAE.decode`."""
     b, k = next(iter(latents.values())).shape[:2]
     flat = {name: v.reshape(b * k, *v.shape[2:]) for name, v in latents.items()}
     lead = {name: _repeat(v, k) for name, v in z["lead"].items()}
-    trajs = model.decode(flat, _repeat(z["x"], k), lead)
+    trajs = model.decode(flat, _repeat(z["x"], k), lead, rollout=rollout)
     return trajs.reshape(b, k, model.cfg.future_steps, 2)
 
 
@@ -446,7 +448,7 @@ def evaluate_losses(model: TAE, data: dict[str, torch.Tensor], batch_size: int =
     n_hw = 0
     for s in range(0, n, batch_size):
         b = {k: v[s : s + batch_size] for k, v in data.items()}
-        out = model(model_inputs(b))
+        out = model(model_inputs(b), rollout="numba")
         err = (out["traj"] - b["target_fut"]).norm(dim=-1)
         ade += float(err.mean(-1).sum())
         fde += float(err[:, -1].sum())

@@ -359,7 +359,7 @@ class TAEPolicy:
         else:
             given = None if v_desired is None else torch.as_tensor(v_desired, dtype=torch.float32)
             terms = None
-        rel, vd = self.model.decode_with_speed(latents, ctx["x"], ctx["lead"], given, terms=terms)
+        rel, vd = self.model.decode_with_speed(latents, ctx["x"], ctx["lead"], given, terms=terms, rollout="numba")
         plan = rel.numpy().astype(np.float64) + ctx["origin"][:, None, :]
         finite = np.isfinite(plan).all(axis=(1, 2)) & np.isfinite(ctx["u"])
         return self._decoded(ctx, plan, finite, vd.numpy())

@@ -51,8 +51,7 @@ def test_braking_relaxation_caps_only_slowing_down_and_both_rollout_paths_agree(
     relax = torch.tensor(rng.uniform(0.5, 5, n))
     ends = {}
     for brake in (0.0, 0.6):
-        with torch.no_grad():  # the numpy path
-            fast = car_following_rollout(v, gap, lead, tau, vd, relax, 30, braking_relax_s=brake)
+        fast = car_following_rollout(v, gap, lead, tau, vd, relax, 30, braking_relax_s=brake, rollout="numba")
         slow = car_following_rollout(v, gap, lead, tau, vd, relax.requires_grad_(True), 30, braking_relax_s=brake)
         torch.testing.assert_close(fast, slow.detach(), rtol=1e-6, atol=1e-6)
         ends[brake] = fast[:, -1]
@@ -74,8 +73,7 @@ def test_braking_urgency_brakes_harder_only_when_far_too_fast_and_both_rollout_p
     relax = torch.full((n,), 3.0, dtype=torch.float64)
     ends = {}
     for power in (0.0, 2.0):
-        with torch.no_grad():  # the numpy path
-            fast = car_following_rollout(v, gap, lead, tau, vd, relax, 30, braking_urgency_power=power)
+        fast = car_following_rollout(v, gap, lead, tau, vd, relax, 30, braking_urgency_power=power, rollout="numba")
         slow = car_following_rollout(v, gap, lead, tau, vd, relax, 30, braking_urgency_power=power)
         torch.testing.assert_close(fast, slow, rtol=1e-6, atol=1e-6)
         ends[power] = fast[:, -1]

@@ -1,0 +1,162 @@
+"""The car-following rollout under TAE's decoder: the longitudinal base motion its residual is added to.
+
+Two implementations of one law, one per use:
+
+- :func:`car_following_rollout` with ``rollout="torch"``: torch operators in the inputs' dtype, differentiable and
+  traceable (training, TorchScript);
+- :func:`follow_leader`, a numba kernel in float64 (inference): :func:`car_following_rollout` with
+  ``rollout="numba"`` runs it on torch tensors, and :mod:`generators.cpu_inference` runs it inside its decoder.
+
+Every option of the law (braking relaxation cap, braking urgency) is implemented in both and nowhere else; the
+parity test (``tests/test_car_following.py``) checks that they agree and that each option changes both.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import torch
+
+DT_S = 0.1  # s, sampling period of the rollout's output (10 Hz)
+SUBSTEP_S = 0.3  # s, integration step of the car-following rollout
+MIN_GAP_M = 7.0  # m, the gap the optimal velocity is computed from never goes below this
+#: ``rollout`` values of :func:`car_following_rollout`: differentiable torch operators, or the numba kernel.
+ROLLOUTS = ("torch", "numba")
+
+
+def substeps(steps: int, substep_s: float = SUBSTEP_S) -> tuple[int, float]:
+    """Number of integration substeps and their length (s) for a horizon of ``steps`` samples of ``DT_S``."""
+    horizon = steps * DT_S
+    n_sub = int(round(horizon / substep_s))
+    return n_sub, horizon / n_sub
+
+
+@numba.njit(cache=True)  # IEEE arithmetic, no fastmath: the float64 operations in the order written
+def follow_leader(
+    v_now, gap, lead_speed, tau, v_desired, relax, brake_relax, n_sub, h, min_gap_m, urgency_power, coarse
+):  # pragma: no cover - compiled
+    """One follower's positions ``coarse`` [n_sub + 1] (m from now, at 0, h, 2h, ... s) under the optimal-velocity
+    law of :func:`car_following_rollout` (all arguments scalars: speeds m/s, gap m, times s)."""
+    v = max(v_now, 0.0)
+    lead_step = lead_speed * h
+    x = 0.0
+    coarse[0] = 0.0
+    for i in range(n_sub):
+        v_opt = min(v_desired, max(gap, min_gap_m) / tau)
+        dv = v_opt - v
+        if dv > 0:
+            acc = dv / relax
+        elif urgency_power > 0:
+            acc = dv / max(brake_relax * min(max(v_opt / max(v, 1e-3), 0.0), 1.0) ** urgency_power, h)
+        else:
+            acc = dv / brake_relax
+        limit = 3.0 if acc > 0 else 8.0  # soft limits: 3 tanh(a / 3) accelerating, 8 tanh(a / 8) braking
+        acc = limit * np.tanh(acc / limit)
+        v_next = max(v + acc * h, 0.0)
+        step = 0.5 * (v + v_next) * h
+        x = x + step
+        coarse[i + 1] = x
+        gap = gap + lead_step - step
+        v = v_next
+
+
+@numba.njit(cache=True)
+def sample_times(steps, n_sub, h):  # pragma: no cover - compiled
+    """Where the 0.1 s samples 1..steps fall on the substep grid: index of the substep before [steps] (int64)
+    and the fraction of the way to the next [steps]."""
+    lo = np.empty(steps, np.int64)
+    frac = np.empty(steps)
+    for j in range(steps):
+        t = (j + 1) * DT_S / h
+        lo[j] = min(int(np.floor(t)), n_sub - 1)
+        frac[j] = t - lo[j]
+    return lo, frac
+
+
+@numba.njit(cache=True)
+def follow_leaders(
+    v_now, gap, lead_speed, tau, v_desired, relax, brake_relax, steps, n_sub, h, min_gap_m, urgency_power
+):  # pragma: no cover - compiled
+    """:func:`follow_leader` for B followers (float64 arrays [B]) sampled every 0.1 s -> positions [B, steps] (m)."""
+    b_count = v_now.shape[0]
+    out = np.empty((b_count, steps))
+    coarse = np.empty(n_sub + 1)
+    lo, frac = sample_times(steps, n_sub, h)
+    for b in range(b_count):
+        follow_leader(
+            v_now[b], gap[b], lead_speed[b], tau[b], v_desired[b], relax[b], brake_relax[b], n_sub, h, min_gap_m,
+            urgency_power, coarse,
+        )  # fmt: skip
+        for j in range(steps):
+            k = lo[j]
+            out[b, j] = coarse[k] * (1 - frac[j]) + coarse[k + 1] * frac[j]
+    return out
+
+
+def car_following_rollout(
+    v_now: torch.Tensor,
+    gap_now: torch.Tensor,
+    lead_speed: torch.Tensor,
+    tau: torch.Tensor,
+    v_desired: torch.Tensor,
+    relax_s: torch.Tensor,
+    steps: int,
+    min_gap_m: float = MIN_GAP_M,
+    substep_s: float = SUBSTEP_S,
+    braking_relax_s: float = 0.0,
+    braking_urgency_power: float = 0.0,
+    rollout: str = "torch",
+) -> torch.Tensor:
+    """Longitudinal positions [B, steps] (m from now, every 0.1 s) of a follower under an optimal-velocity law.
+
+    The follower relaxes within ``relax_s`` seconds toward ``min(v_desired, gap / tau)`` (with ``gap`` the
+    front-to-front distance, floored at ``min_gap_m``), the speed at which its time headway would be ``tau`` (s):
+    steady following has exactly the headway of the aggressiveness latent, and a shorter ``tau`` never gives less
+    progress. Slowing down, it relaxes within at most ``braking_relax_s`` seconds (0 = ``relax_s`` either way),
+    times ``(v_target / v) ** braking_urgency_power`` (0 = off). The leader keeps its speed. Integrated with
+    ``substep_s`` steps (semi-implicit in v, exact positions for piecewise-constant acceleration) and sampled at
+    0.1 s by linear interpolation. Inputs are [B] (speeds m/s, gap m, times s).
+
+    ``rollout``: ``"torch"`` (differentiable, traceable, in the inputs' dtype: training) or ``"numba"`` (the
+    inference kernel :func:`follow_leaders` in float64, returned in the inputs' dtype; no gradients).
+    """
+    if rollout not in ROLLOUTS:
+        raise ValueError(f"rollout must be one of {ROLLOUTS}, got {rollout!r}; use 'torch' to train, 'numba' to infer")
+    n_sub, h = substeps(steps, substep_s)
+    relax = relax_s.clamp(min=h)
+    brake_relax = relax.clamp(max=braking_relax_s) if braking_relax_s > 0 else relax
+    if rollout == "numba":
+        arrays = (v_now, gap_now, lead_speed, tau, v_desired, relax, brake_relax)
+        out = follow_leaders(
+            *(a.detach().cpu().numpy().astype(np.float64) for a in arrays),
+            steps,
+            n_sub,
+            h,
+            float(min_gap_m),
+            float(braking_urgency_power),
+        )
+        return torch.as_tensor(out, dtype=v_now.dtype, device=v_now.device)
+    v = v_now.clamp(min=0.0)
+    gap = gap_now
+    x = torch.zeros_like(v_now)
+    xs = [x]
+    for _ in range(n_sub):
+        v_opt = torch.minimum(v_desired, gap.clamp(min=min_gap_m) / tau)
+        dv = v_opt - v
+        braking = brake_relax
+        if braking_urgency_power > 0:
+            ratio = (v_opt / v.clamp(min=1e-3)).clamp(min=0.0, max=1.0)
+            braking = (brake_relax * ratio**braking_urgency_power).clamp(min=h)
+        acc = dv / torch.where(dv > 0, relax, braking)
+        acc = torch.where(acc > 0, 3.0 * torch.tanh(acc / 3.0), 8.0 * torch.tanh(acc / 8.0))  # soft limits, m/s^2
+        v_next = (v + acc * h).clamp(min=0.0)
+        step = 0.5 * (v + v_next) * h
+        x = x + step
+        gap = gap + lead_speed * h - step
+        v = v_next
+        xs.append(x)
+    coarse = torch.stack(xs, dim=1)  # [B, n_sub + 1] at 0, h, 2h, ...
+    t = torch.arange(1, steps + 1, dtype=v_now.dtype, device=v_now.device) * DT_S / h
+    lo = t.floor().long().clamp(max=n_sub - 1)
+    frac = (t - lo.to(t.dtype)).view(1, -1)
+    return coarse[:, lo] * (1 - frac) + coarse[:, lo + 1] * frac
