@@ -9,6 +9,10 @@ Two implementations of one law, one per use:
 
 Every option of the law (braking relaxation cap, braking urgency) is implemented in both and nowhere else; the
 parity test (``tests/test_car_following.py``) checks that they agree and that each option changes both.
+
+The CPU backend compiles the kernel's source again inside its decoder (with its fastmath flags), and numba's cache
+of that decoder only notices changes of ``generators/cpu_kernels.py``: after editing the kernel here, delete
+``generators/__pycache__/cpu_kernels*.nbi`` (or touch cpu_kernels.py).
 """
 
 from __future__ import annotations

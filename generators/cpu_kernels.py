@@ -27,7 +27,7 @@ _jit = numba.njit(cache=True, fastmath=FASTMATH_FLAGS)
 #: above, for the decoder below, whose numbers they keep. Not cached: numba's cache key ignores the fastmath flags,
 #: so a cached copy would be mistaken for the IEEE one. The decoder's own cache holds them compiled in, and numba
 #: invalidates it when this file changes, not when car_following.py does: after editing the law there, delete
-#: generators/__pycache__/cpu_kernels*.nb[ci] (or touch this file).
+#: generators/__pycache__/cpu_kernels*.nbi (or touch this file).
 _jit_fast_uncached = numba.njit(cache=False, fastmath=FASTMATH_FLAGS)
 _follow_leader = _jit_fast_uncached(follow_leader.py_func)
 _sample_times = _jit_fast_uncached(sample_times.py_func)

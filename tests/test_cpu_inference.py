@@ -10,7 +10,7 @@ from generators.cpu_inference import CpuTAE
 from generators.tae import TAE, TAEConfig, encode_lane_graph, scene_context
 
 
-def _scene(rng: np.random.Generator, vehicles: int, lanes: int = 40, hist: int = 20):
+def random_scene(rng: np.random.Generator, vehicles: int, lanes: int = 40, hist: int = 20):
     x0 = rng.uniform(0.0, 150.0, vehicles)
     y0 = rng.choice([0.0, 4.0, 8.0], vehicles) + rng.normal(0.0, 0.3, vehicles)
     v = rng.uniform(15.0, 30.0, vehicles)
@@ -56,7 +56,7 @@ def test_cpu_twin_matches_torch(config, vehicles):
     torch.manual_seed(0)
     model = TAE(config).eval()
     rng = np.random.default_rng(1)
-    states, mask, sizes, nodes, rel = _scene(rng, vehicles)
+    states, mask, sizes, nodes, rel = random_scene(rng, vehicles)
     targets = np.array([i for i in range(vehicles) if i != 1])
     b = len(targets)
     m = 12

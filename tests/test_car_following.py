@@ -1,0 +1,183 @@
+"""Parity of the car-following rollout's implementations on random weights and scenes, for every TAEConfig option
+that the decoder or the rollout reads: the torch rollout (training), the numba kernel under the torch decoder
+(``rollout="numba"``: the eager and torchscript backends, eval-generator) and the CPU backend's decoder, which runs
+the same kernel after its own decoder layers.
+
+Tolerances: float32 torch against the float64 kernel (rounded to float32) differ by float32 rounding of positions
+up to about 100 m over 30 substep updates, so ``ATOL_F32_M`` = 2e-4 m (the largest difference seen is 3e-5 m);
+the float64 torch rollout against the kernel differ only by the order of a few float64 operations and by tanh's
+implementation, so ``ATOL_F64_M`` = 1e-9 m.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+
+import numpy as np
+import pytest
+import torch
+
+from generators.car_following import car_following_rollout
+from generators.cpu_inference import CpuTAE
+from generators.tae import NO_LEADER_GAP_M, TAE, TAEConfig, encode_lane_graph, scene_context
+from tests.test_cpu_inference import random_scene
+
+ATOL_F32_M = 2e-4
+ATOL_F64_M = 1e-9
+#: Each option the decoder or the rollout reads, with a second value that must change the plans.
+OPTION_CHANGES = {
+    "desired_speed_margin": 4.0,
+    "braking_relax_s": 0.6,
+    "braking_urgency_power": 2.0,
+    "agg_mu": 0.6,
+    "agg_sigma": 0.6,
+    "decoder_headway_input": True,
+    "decoder_context_dim": 0,
+    "future_steps": 21,
+    "gauss_dim": 4,
+    "decoder_hidden": 64,
+}
+#: The options only the encoder (or the variant choice) reads.
+ENCODER_OPTIONS = {
+    "variant",
+    "feature_dim",
+    "actor_channels",
+    "lane_dim",
+    "lane_layers",
+    "history_steps",
+    "intention_prior",
+}
+
+
+def test_every_decoder_option_is_covered():
+    assert set(TAEConfig.__dataclass_fields__) == ENCODER_OPTIONS | set(OPTION_CHANGES)
+
+
+def _model(cfg: TAEConfig, like: TAE | None = None) -> TAE:
+    """A TAE of random weights (the decoder's output layer scaled up, so that the decoded desired speeds and
+    relaxation times spread), or of ``like``'s weights where the shapes agree."""
+    torch.manual_seed(0)
+    model = TAE(cfg).eval()
+    with torch.no_grad():
+        model.decoder[4].weight.mul_(20.0)
+        model.decoder[4].bias.normal_(0.0, 1.5)
+        if like is not None:
+            own = model.state_dict()
+            for name, value in like.state_dict().items():
+                if name in own and own[name].shape == value.shape:
+                    own[name].copy_(value)
+                elif name in own:  # same rows, one more or fewer input or output column
+                    rows = min(own[name].shape[0], value.shape[0])
+                    cols = min(own[name].shape[-1], value.shape[-1]) if own[name].dim() > 1 else None
+                    if cols is None:
+                        own[name][:rows].copy_(value[:rows])
+                    else:
+                        own[name][:rows, :cols].copy_(value[:rows, :cols])
+    return model
+
+
+def _plans(model: TAE, seed: int = 1) -> dict[str, np.ndarray]:
+    """Plans [B, F, 2] (m) of one random scene by each implementation: ``torch``, ``numba`` (the kernel under the
+    torch decoder), ``cpu`` (the CPU backend), ``torch64`` and ``numba64`` (the torch decoder in float64)."""
+    rng = np.random.default_rng(seed)
+    states, mask, sizes, nodes, rel = random_scene(rng, 16)
+    targets = np.array([i for i in range(16) if i != 1])
+    b = len(targets)
+    lane_idx = rng.integers(0, len(nodes), (b, 12))
+    lane_ok = rng.random((b, 12)) < 0.8
+    select = (torch.from_numpy(lane_idx), torch.from_numpy(lane_ok))
+    with torch.inference_mode():
+        feats = encode_lane_graph(model, torch.from_numpy(nodes), torch.from_numpy(rel))
+        x, lead = scene_context(
+            model, torch.from_numpy(states), torch.from_numpy(mask), torch.from_numpy(sizes),
+            torch.from_numpy(nodes), None, torch.from_numpy(targets), lane_feats=feats, lane_select=select,
+        )  # fmt: skip
+        z = model.encode_features(x, lead)
+    # encoded and forced intentions, encoded and shifted scores
+    intention = np.arange(b) % 4 - 1
+    u_fixed = np.where(np.arange(b) % 3 == 0, np.nan, rng.normal(0.0, 1.5, b))
+    z_int = np.where((intention >= 0)[:, None], np.eye(3, dtype=np.float32)[np.maximum(intention, 0)], z["z_int"])
+    u = torch.from_numpy(np.where(np.isnan(u_fixed), z["u"][:, 0].numpy(), u_fixed).astype(np.float32))[:, None]
+    latents = {"z_int": torch.from_numpy(z_int), "u": u, "z_gauss": z["z_gauss"]}
+    out = {}
+    with torch.inference_mode():
+        for rollout in ("torch", "numba"):
+            out[rollout] = model.decode(latents, x, lead, rollout=rollout).numpy()
+    model64 = _double(model)
+    with torch.inference_mode():
+        lat64 = {k: v.double() for k, v in latents.items()}
+        lead64 = {k: v.double() if v.is_floating_point() else v for k, v in lead.items()}
+        for rollout in ("torch", "numba"):
+            out[f"{rollout}64"] = model64.decode(lat64, x.double(), lead64, rollout=rollout).numpy()
+    cpu = CpuTAE(model)
+    enc = cpu.encode(states, mask, sizes, targets, nodes[:, :2], cpu.lane_keys(feats.numpy()), lane_idx, lane_ok)
+    out["cpu"] = cpu.decode(enc, u_fixed, intention)[0]
+    out["has_leader"] = lead["has"].numpy()
+    return out
+
+
+def _double(model: TAE) -> TAE:
+    copy = TAE(model.cfg).eval()
+    copy.load_state_dict(model.state_dict())
+    return copy.double()
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        TAEConfig(),
+        *(dataclasses.replace(TAEConfig(), **{name: value}) for name, value in OPTION_CHANGES.items()),
+        TAEConfig(desired_speed_margin=2.0, braking_relax_s=0.9, braking_urgency_power=0.7, decoder_headway_input=True),
+    ],
+    ids=["default", *OPTION_CHANGES, "combined"],
+)
+def test_rollout_implementations_agree(cfg):
+    plans = _plans(_model(cfg))
+    assert plans["has_leader"].any() and not plans["has_leader"].all()
+    np.testing.assert_allclose(plans["numba"], plans["torch"], rtol=0, atol=ATOL_F32_M)
+    np.testing.assert_allclose(plans["cpu"], plans["torch"], rtol=0, atol=ATOL_F32_M)
+    np.testing.assert_allclose(plans["numba64"], plans["torch64"], rtol=0, atol=ATOL_F64_M)
+
+
+@pytest.mark.parametrize("name", list(OPTION_CHANGES))
+def test_every_option_changes_every_implementation(name):
+    base = _model(TAEConfig())
+    changed = _model(dataclasses.replace(TAEConfig(), **{name: OPTION_CHANGES[name]}), like=base)
+    before, after = _plans(base), _plans(changed)
+    steps = min(before["torch"].shape[1], after["torch"].shape[1])
+    for impl in ("torch", "numba", "cpu", "torch64", "numba64"):
+        moved = np.abs(after[impl][:, :steps] - before[impl][:, :steps]).max()
+        assert moved > 100 * ATOL_F32_M, f"{impl} plans ignore {name} (max change {moved:.2e} m)"
+    if name == "future_steps":
+        assert {p.shape[1] for p in after.values() if p.ndim == 3} == {OPTION_CHANGES[name]}
+
+
+def test_numba_rollout_reads_every_rollout_option():
+    """Each keyword of the rollout changes the kernel's positions as it changes torch's (scalar inputs, float64)."""
+    rng = np.random.default_rng(2)
+    n = 400
+    v = torch.tensor(rng.uniform(0.0, 35.0, n))
+    gap = torch.tensor(np.where(rng.random(n) < 0.2, NO_LEADER_GAP_M, rng.uniform(1.0, 150.0, n)))
+    lead = torch.tensor(rng.uniform(0.0, 35.0, n))
+    tau = torch.tensor(rng.uniform(0.5, 4.0, n))
+    vd = v + torch.tensor(rng.uniform(-5.0, 10.0, n))
+    relax = torch.tensor(rng.uniform(0.1, 5.0, n))
+    base = {"min_gap_m": 7.0, "substep_s": 0.3, "braking_relax_s": 0.0, "braking_urgency_power": 0.0}
+    changes = {"min_gap_m": 12.0, "substep_s": 0.1, "braking_relax_s": 0.6, "braking_urgency_power": 1.5}
+    signature = inspect.signature(car_following_rollout).parameters
+    assert set(changes) == {k for k, p in signature.items() if p.default is not p.empty and k != "rollout"}
+    for name, value in [(None, None), *changes.items()]:
+        kwargs = base if name is None else {**base, name: value}
+        torch_x = car_following_rollout(v, gap, lead, tau, vd, relax, 30, **kwargs, rollout="torch")
+        numba_x = car_following_rollout(v, gap, lead, tau, vd, relax, 30, **kwargs, rollout="numba")
+        torch.testing.assert_close(numba_x, torch_x, rtol=0, atol=ATOL_F64_M)
+        if name is not None:
+            reference = car_following_rollout(v, gap, lead, tau, vd, relax, 30, **base, rollout="numba")
+            assert float((numba_x - reference).abs().max()) > 0.1, f"the kernel ignores {name}"
+
+
+def test_unknown_rollout_is_refused_with_the_choices():
+    one = torch.ones(1)
+    with pytest.raises(ValueError, match="'torch' to train, 'numba' to infer"):
+        car_following_rollout(one, one, one, one, one, one, 30, rollout="numpy")
