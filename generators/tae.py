@@ -39,8 +39,10 @@ from generators.tae_features import (
     NO_LEADER_GAP_M,
     POS_SCALE_M,
     SPEED_SCALE_MPS,
+    ActorNet,
     Attention,
     FeatureExtractor,
+    LaneGraphNet,
     actor_inputs,
     leader_features,
     leader_state,
@@ -48,7 +50,8 @@ from generators.tae_features import (
 
 N_INTENTIONS = 3
 VARIANTS = ("tae", "vanilla")
-#: Names other modules import from here (the feature extractor and the rollout live in their own modules).
+#: Public names, including those of the feature extractor (generators.tae_features) and of the rollout
+#: (generators.car_following), which are importable from here as before.
 __all__ = [
     "DT_S",
     "LEADER_LATERAL_M",
@@ -59,8 +62,12 @@ __all__ = [
     "SUBSTEP_S",
     "TAE",
     "VARIANTS",
+    "ActorNet",
     "Attention",
+    "FeatureExtractor",
+    "LaneGraphNet",
     "TAEConfig",
+    "actor_inputs",
     "car_following_rollout",
     "encode_lane_graph",
     "leader_features",
