@@ -131,6 +131,8 @@ def car_following_rollout(
     brake_relax = relax.clamp(max=braking_relax_s) if braking_relax_s > 0 else relax
     if rollout == "numba":
         arrays = (v_now, gap_now, lead_speed, tau, v_desired, relax, brake_relax)
+        if torch.jit.is_tracing() or (torch.is_grad_enabled() and any(a.requires_grad for a in arrays)):
+            raise ValueError("rollout='numba' has no gradients and cannot be traced; use rollout='torch' for that")
         out = follow_leaders(
             *(a.detach().cpu().numpy().astype(np.float64) for a in arrays),
             steps,

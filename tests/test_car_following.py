@@ -181,3 +181,11 @@ def test_unknown_rollout_is_refused_with_the_choices():
     one = torch.ones(1)
     with pytest.raises(ValueError, match="'torch' to train, 'numba' to infer"):
         car_following_rollout(one, one, one, one, one, one, 30, rollout="numpy")
+
+
+def test_numba_rollout_refuses_inputs_that_need_gradients():
+    one = torch.ones(1)
+    with pytest.raises(ValueError, match="use rollout='torch'"):
+        car_following_rollout(one, one, one, one, one, one.requires_grad_(True), 30, rollout="numba")
+    with torch.no_grad():  # the same inputs without gradients are fine
+        assert car_following_rollout(one, one, one, one, one, one, 30, rollout="numba").shape == (1, 30)

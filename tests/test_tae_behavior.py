@@ -52,7 +52,8 @@ def test_braking_relaxation_caps_only_slowing_down_and_both_rollout_paths_agree(
     ends = {}
     for brake in (0.0, 0.6):
         fast = car_following_rollout(v, gap, lead, tau, vd, relax, 30, braking_relax_s=brake, rollout="numba")
-        slow = car_following_rollout(v, gap, lead, tau, vd, relax.requires_grad_(True), 30, braking_relax_s=brake)
+        trained = relax.clone().requires_grad_(True)  # the torch rollout, with gradients
+        slow = car_following_rollout(v, gap, lead, tau, vd, trained, 30, braking_relax_s=brake)
         torch.testing.assert_close(fast, slow.detach(), rtol=1e-6, atol=1e-6)
         ends[brake] = fast[:, -1]
     speeding_up = torch.minimum(vd, gap.clamp(min=7.0) / tau) > v + 1.0  # and the leader is far: never brakes
