@@ -249,7 +249,7 @@ class AdversaryTrainConfig:
 
 def make_env_fn(config: AdversaryTrainConfig) -> Callable[[], Any]:
     """Constructor of one adversary env of a run."""
-    from tae_env.multi_agent import parallel_env
+    from agents.adversary_env import parallel_env
 
     def make() -> Any:
         return parallel_env(

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 from highway_env.vehicle.behavior import IDMVehicle
 
-from agents.policies import (
+from agents.ego_policy import (
     FASTER,
     IDLE,
     LANE_LEFT,
@@ -40,8 +40,8 @@ from agents.policies import (
     META_ACTIONS,
     SLOWER,
     EgoPolicy,
-    _unwrapped,
     replace_ego,
+    unwrapped,
 )
 
 
@@ -125,7 +125,7 @@ class BehaviorAwarePolicy(EgoPolicy):
     PATH_HALF_WIDTH_SLACK_M = 0.5  # a neighbour is in the ego's path when |dy| < mean width + this
 
     def reset(self, env) -> None:
-        base = _unwrapped(env)
+        base = unwrapped(env)
         ego = base.vehicle
         if isinstance(ego, PlannedVehicle):
             return
@@ -135,7 +135,7 @@ class BehaviorAwarePolicy(EgoPolicy):
         replace_ego(base, planned)
 
     def act(self, obs: np.ndarray, env) -> Any:
-        base = _unwrapped(env)
+        base = unwrapped(env)
         if not hasattr(base.action_space, "n"):
             raise ValueError("the behavior-aware policy drives DiscreteMetaAction egos; use that action type")
         a = self.assess(env)
@@ -146,7 +146,7 @@ class BehaviorAwarePolicy(EgoPolicy):
         (m), ``margin`` [A] smallest predicted gap (m, see :meth:`_gaps`), ``unsafe_after`` [A] time (s) until the
         gap first falls under ``SAFE_MARGIN_M`` (the horizon if never), ``progress`` [A] (m along x) and
         ``braking`` [A] hardest braking (m/s^2)."""
-        base = _unwrapped(env)
+        base = unwrapped(env)
         if not isinstance(base.vehicle, PlannedVehicle):
             self.reset(env)
         ego = base.vehicle

@@ -23,39 +23,35 @@ from typing import Any
 
 import numpy as np
 
-#: DiscreteMetaAction indices of highway-env.
-LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = 0, 1, 2, 3, 4
-META_ACTIONS = (LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER)
+from agents.ego_policy import (
+    FASTER,
+    IDLE,
+    LANE_LEFT,
+    LANE_RIGHT,
+    META_ACTIONS,
+    SLOWER,
+    EgoPolicy,
+    replace_ego,
+    unwrapped,
+)
+
+__all__ = [
+    "FASTER",
+    "IDLE",
+    "LANE_LEFT",
+    "LANE_RIGHT",
+    "META_ACTIONS",
+    "POLICY_NAMES",
+    "SLOWER",
+    "EgoPolicy",
+    "IDMMobilPolicy",
+    "KeepLanePolicy",
+    "SB3Policy",
+    "make_policy",
+    "replace_ego",
+]
+
 POLICY_NAMES = ("idm", "keep-lane", "behavior-aware")
-
-
-class EgoPolicy:
-    """An ego driver: ``reset(env)`` after every ``env.reset``, then ``act(obs, env)`` each step."""
-
-    name = "policy"
-
-    def reset(self, env) -> None:
-        """Prepare for a new episode of ``env`` (already reset)."""
-
-    def act(self, obs: np.ndarray, env) -> Any:
-        """The action for this step."""
-        raise NotImplementedError
-
-
-def _unwrapped(env):
-    return getattr(env, "unwrapped", env)
-
-
-def replace_ego(base, vehicle) -> None:
-    """Put ``vehicle`` in the place of ``base``'s ego (road, controlled vehicles, action and observation types)."""
-    ego = base.vehicle
-    road = base.road
-    road.vehicles[road.vehicles.index(ego)] = vehicle
-    base.controlled_vehicles[base.controlled_vehicles.index(ego)] = vehicle
-    for owner in (getattr(base, "action_type", None), getattr(base, "observation_type", None)):
-        for attr in ("controlled_vehicle", "observer_vehicle"):
-            if owner is not None and getattr(owner, attr, None) is ego:
-                setattr(owner, attr, vehicle)
 
 
 class IDMMobilPolicy(EgoPolicy):
@@ -67,7 +63,7 @@ class IDMMobilPolicy(EgoPolicy):
         from highway_env.vehicle.behavior import IDMVehicle
         from highway_env.vehicle.graphics import VehicleGraphics
 
-        base = _unwrapped(env)
+        base = unwrapped(env)
         ego = base.vehicle
         if isinstance(ego, IDMVehicle):
             return
@@ -90,7 +86,7 @@ class KeepLanePolicy(EgoPolicy):
 
 def _idle_like(env) -> Any:
     """IDLE for discrete meta actions, zero acceleration and steering for continuous ones."""
-    space = _unwrapped(env).action_space
+    space = unwrapped(env).action_space
     if hasattr(space, "n"):
         return IDLE
     return np.zeros(space.shape, dtype=space.dtype)

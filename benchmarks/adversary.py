@@ -265,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--json", help="write the result here")
     args = parser.parse_args(argv)
-    from tae_env.multi_agent import parallel_env
+    from agents.adversary_env import parallel_env
 
     runs: dict[str, tuple[AdversaryController, dict]] = {}
     for path in args.model or []:

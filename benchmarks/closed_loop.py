@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from agents.evaluation import rate_text
 from benchmarks.report import header, publish
+from generators.labels import INTENTIONS
 from generators.model_store import checkpoint_identity
 
 IDM_EGO = "highway_env.vehicle.behavior.IDMVehicle"
@@ -270,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
             p.add_argument("--offsets", type=float, nargs="+", default=list(OFFSETS))
             p.add_argument(
                 "--intention",
-                choices=["keep", "left", "right"],
+                choices=list(INTENTIONS),
                 help="also force this intention on every TAE vehicle (commanded versus done lane changes)",
             )
     args = parser.parse_args(argv)

@@ -10,6 +10,16 @@
 
 from __future__ import annotations
 
+from importlib import metadata as _metadata
+
+try:
+    #: The installed distribution's version; ``pyproject.toml`` is its one source.
+    __version__ = _metadata.version("tae-stress")
+except _metadata.PackageNotFoundError as _exc:
+    raise ImportError(
+        "the tae-stress distribution is not installed; run `pip install -e .` in the repository"
+    ) from _exc
+
 
 def load(path=None):
     """Load a TAE checkpoint, the bundled default if ``path`` is None; returns (model in eval mode, metadata)."""

@@ -20,10 +20,10 @@ from pathlib import Path
 import torch
 from torch.nn import functional as fnn
 
+from generators.labels import INTENTIONS
 from generators.tae import N_INTENTIONS, TAE
 from generators.training import candidate_latents, decode_latent_sets, model_inputs
 
-INTENTION_NAMES = ("keep", "left", "right")
 BEHAVIOR_NAMES = ("most_likely", "aggressive", "conservative", "left", "right", "forward")
 
 
@@ -115,9 +115,9 @@ class TAEModel:
         if intention is None:
             cls = enc["z_int"].argmax(-1)
         elif isinstance(intention, str):
-            if intention not in INTENTION_NAMES:
-                raise ValueError(f"intention must be one of {INTENTION_NAMES}, got {intention!r}")
-            cls = torch.full((b,), INTENTION_NAMES.index(intention))
+            if intention not in INTENTIONS:
+                raise ValueError(f"intention must be one of {INTENTIONS}, got {intention!r}")
+            cls = torch.full((b,), INTENTIONS.index(intention))
         else:
             cls = torch.as_tensor(intention).long().expand(b)
             if bool(((cls < 0) | (cls >= N_INTENTIONS)).any()):

@@ -26,6 +26,7 @@ from scipy import stats
 from sklearn.decomposition import PCA
 from sklearn.mixture import BayesianGaussianMixture
 
+from generators.labels import INTENTIONS
 from generators.tae import TAE
 from generators.training import (
     _to_tensors,
@@ -89,7 +90,7 @@ def behavior_metrics(res: dict, data: dict[str, torch.Tensor]) -> dict:
     pred = res["int_logits"].argmax(-1)
     recall = {
         name: float((pred[has & (lab == k)] == k).float().mean()) if bool((has & (lab == k)).any()) else None
-        for k, name in enumerate(("keep", "left", "right"))
+        for k, name in enumerate(INTENTIONS)
     }
     hw = data["headway_label"]
     ok = torch.isfinite(hw)

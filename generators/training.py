@@ -31,6 +31,7 @@ import torch
 from torch import nn
 from torch.nn import functional as fnn
 
+from generators import __version__
 from generators.tae import N_INTENTIONS, TAE, TAEConfig, leader_state
 
 DIVERSITY_REMAINING = ("encoded", "prior")
@@ -579,13 +580,7 @@ def train_generator(
         "train_config": asdict(train_config),
         "metrics": log[-1].get("val", {}) if log else {},
         "log": log,
-        "package_version": _package_version(),
+        "package_version": __version__,
     }
     save_checkpoint(model, out, metadata)
     return metadata
-
-
-def _package_version() -> str:
-    from tae_env import __version__
-
-    return __version__

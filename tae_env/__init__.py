@@ -8,15 +8,19 @@ Importing the package registers the Gymnasium ids ``TAE-Stress-v0`` (highway) an
 
     env = gym.make("TAE-Stress-v0", config={"behavior": {"program": "sweep", "offset": 1.5}})
 
-``tae_env.parallel_env(ego="idm", k=3)`` is a PettingZoo ``ParallelEnv`` whose agents steer the behavior latents of
-the TAE vehicles nearest the ego (see :mod:`tae_env.multi_agent`; imported on first use).
+``tae_env.parallel_env(ego=policy, k=3)`` is a PettingZoo ``ParallelEnv`` whose agents steer the behavior latents of
+the TAE vehicles nearest the ego, an ego policy object (``reset(env)``, ``act(obs, env)``) or a factory of one (see
+:mod:`tae_env.multi_agent`; imported on first use). ``agents.adversary_env.parallel_env(ego="idm", k=3)`` builds it
+with a named ego (``idm``, ``keep-lane``, ``behavior-aware`` or an SB3 ``.zip``).
 
 The command line lives in :mod:`tae_env.cli` (``tae-stress --help``).
 """
 
 from gymnasium.envs.registration import register, registry
 
-__version__ = "0.3.0"
+from generators import __version__
+
+__all__ = ["ENV_IDS", "__version__", "parallel_env"]
 
 #: Registered env ids and their entry points.
 ENV_IDS = {

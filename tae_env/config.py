@@ -14,9 +14,10 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from generators.labels import INTENTIONS
+
 #: Programs that set the behavior latents of the background vehicles each episode.
 BEHAVIOR_PROGRAMS = ("sample", "encode", "sweep", "fixed")
-INTENTIONS = ("keep", "left", "right")
 #: TAE inference backends (see :mod:`tae_env.tae_policy`); all give the same plans to float32 rounding.
 INFERENCE_BACKENDS = ("cpu", "torchscript", "eager")
 #: Observation features the fast Kinematics builder supports.

@@ -1,11 +1,13 @@
 """A PettingZoo ``ParallelEnv`` whose agents steer the behavior latents of TAE background vehicles.
 
 The adversaries are the ``k`` TAE vehicles nearest the ego at reset (ranked by centre distance, nearest =
-``adversary_0``); the ego is a fixed policy under test (:func:`agents.policies.make_policy`: ``idm``, ``keep-lane``,
-``behavior-aware`` or an SB3 ``.zip``). Each adversary chooses, every step, the latents its TAE vehicle drives with
-(applied through :meth:`tae_env.env.TAEStressEnv.set_behavior`)::
+``adversary_0``); the ego is a fixed policy under test, given by the caller: an object with ``reset(env)`` and
+``act(obs, env)`` (such as :class:`agents.policies.EgoPolicy`) or a zero-argument factory of one. Each adversary
+chooses, every step, the latents its TAE vehicle drives with (applied through
+:meth:`tae_env.env.TAEStressEnv.set_behavior`). With a named ego (``idm``, ``keep-lane``, ``behavior-aware`` or an SB3
+``.zip``), build it through :func:`agents.adversary_env.parallel_env`::
 
-    from tae_env import parallel_env
+    from agents.adversary_env import parallel_env
 
     env = parallel_env(ego="idm", k=3, config={"vehicles_count": 20})
     obs, infos = env.reset(seed=0)
@@ -181,11 +183,26 @@ def adversary_reward(
     return float(sum(terms.values())), terms
 
 
+def ego_policy(ego: Any) -> Any:
+    """The ego policy from ``ego``: an object with ``reset(env)`` and ``act(obs, env)``, or a zero-argument factory
+    of one (called once)."""
+    if isinstance(ego, type) or (callable(ego) and not hasattr(ego, "act")):
+        ego = ego()
+    if not (callable(getattr(ego, "act", None)) and callable(getattr(ego, "reset", None))):
+        raise ValueError(
+            f"ego must be a policy object with reset(env) and act(obs, env), or a factory of one, got {ego!r}; "
+            "for a named ego ('idm', 'keep-lane', 'behavior-aware' or an SB3 .zip) use "
+            "agents.adversary_env.parallel_env(ego=...)"
+        )
+    return ego
+
+
 class AdversaryParallelEnv(ParallelEnv):
     """TAE-Stress with adversarial agents steering the latents of the ``k`` TAE vehicles nearest the ego.
 
-    See the module docstring for actions, observations, rewards and timing. Arguments: ``ego`` (a policy name, an
-    SB3 ``.zip`` path or an :class:`agents.policies.EgoPolicy`), ``k`` agents, ``config`` (the underlying env's
+    See the module docstring for actions, observations, rewards and timing. Arguments: ``ego`` (an object with
+    ``reset(env)`` and ``act(obs, env)``, e.g. an :class:`agents.policies.EgoPolicy`, or a zero-argument factory of
+    one), ``k`` agents, ``config`` (the underlying env's
     config), ``render_mode`` (None, ``"rgb_array"`` or ``"human"``), ``env_id`` (TAE-Stress-v0 or
     TAE-Stress-Merge-v0), ``reward_weights`` (:class:`RewardWeights` or a dict), ``levels`` and
     ``max_aggressiveness`` (the action's aggressiveness grid), ``neighbours`` in the observation.
@@ -200,7 +217,7 @@ class AdversaryParallelEnv(ParallelEnv):
 
     def __init__(
         self,
-        ego: Any = "idm",
+        ego: Any,
         k: int = 3,
         config: Mapping[str, Any] | None = None,
         render_mode: str | None = None,
@@ -229,11 +246,7 @@ class AdversaryParallelEnv(ParallelEnv):
         self.base = ENV_CLASSES[env_id](config=dict(config or {}), render_mode=render_mode)
         self.env_id = env_id
         self.render_mode = render_mode
-        if isinstance(ego, str):
-            from agents.policies import make_policy
-
-            ego = make_policy(ego)
-        self.ego = ego
+        self.ego = ego_policy(ego)
         self.k = k
         self.levels = np.linspace(-max_aggressiveness, max_aggressiveness, levels)
         self.neighbours = neighbours
@@ -501,9 +514,10 @@ class AdversaryParallelEnv(ParallelEnv):
 
 
 def parallel_env(
-    ego: Any = "idm", k: int = 3, config: Mapping[str, Any] | None = None, render_mode: str | None = None, **kwargs
+    ego: Any, k: int = 3, config: Mapping[str, Any] | None = None, render_mode: str | None = None, **kwargs
 ) -> AdversaryParallelEnv:
-    """The adversary ``ParallelEnv`` (see :class:`AdversaryParallelEnv` for the keyword arguments)."""
+    """The adversary ``ParallelEnv`` against the ego policy ``ego`` (an object or a factory; see
+    :class:`AdversaryParallelEnv` for the keyword arguments)."""
     return AdversaryParallelEnv(ego=ego, k=k, config=config, render_mode=render_mode, **kwargs)
 
 

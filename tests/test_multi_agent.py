@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
+from agents.adversary_env import parallel_env
 from tae_env.multi_agent import (
     AdversaryParallelEnv,
     RewardWeights,
     StepEvents,
     adversary_reward,
     latent_nll,
-    parallel_env,
     realism_cost,
 )
 from tae_env.traffic import TAE
@@ -337,11 +337,12 @@ def test_train_adversary_smoke_saves_reloads_and_benchmarks(tmp_path, capsys):
 def test_aec_version_passes_the_api_test():
     from pettingzoo.test import api_test
 
+    from agents.policies import make_policy
     from tae_env.multi_agent import env as aec_env
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        api_test(aec_env(k=2, config=dict(SMALL)), num_cycles=6)
+        api_test(aec_env(ego=make_policy("idm"), k=2, config=dict(SMALL)), num_cycles=6)
 
 
 def test_adversary_benchmark_picks_the_best_sweep_and_compares():
@@ -366,3 +367,16 @@ def test_adversary_benchmark_picks_the_best_sweep_and_compares():
     assert c["realism_reference_mode"] == "sweep +1.5" and c["realism_no_worse_than_reference"]
     summaries["sample"]["ego_at_fault_rate"] = 0.0
     assert compare(summaries, ["adversary"], best, sweeps)["adversary"]["at_fault_ratio_vs_sample"] is None
+
+
+def test_ego_comes_from_the_caller():
+    """tae_env.multi_agent takes a policy object or a factory; a name needs the agents layer's constructor."""
+    from agents.policies import KeepLanePolicy
+    from tae_env import parallel_env as tae_parallel_env
+
+    policy = KeepLanePolicy()
+    assert tae_parallel_env(ego=policy, k=1, config=dict(SMALL)).ego is policy
+    assert isinstance(tae_parallel_env(ego=KeepLanePolicy, k=1, config=dict(SMALL)).ego, KeepLanePolicy)
+    assert isinstance(parallel_env(ego="keep-lane", k=1, config=dict(SMALL)).ego, KeepLanePolicy)
+    with pytest.raises(ValueError, match="agents.adversary_env.parallel_env"):
+        tae_parallel_env(ego="idm", k=1, config=dict(SMALL))
