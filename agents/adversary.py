@@ -406,19 +406,17 @@ class AdversaryController:
 
 
 # --- command line -----------------------------------------------------------------------------------------------------
-def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add the ``train-adversary`` subcommand to ``subparsers`` (it sets ``func=run_from_args``)."""
+def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Describe the ``train-adversary`` subcommand in ``p`` and add its arguments (it sets ``func=run_from_args``)."""
     from tae_env.multi_agent import RewardWeights
 
     defaults = RewardWeights()
-    p = subparsers.add_parser(
-        "train-adversary",
-        help="train adversarial TAE behaviors (parameter-shared PPO) against a fixed ego policy",
-        description="Train one PPO policy (stable-baselines3, shared by all agents) that steers the aggressiveness "
+    p.description = (
+        "Train one PPO policy (stable-baselines3, shared by all agents) that steers the aggressiveness "
         "and intention of the K TAE vehicles nearest the ego (the PettingZoo env tae_env.multi_agent) against a "
         "fixed ego. Reward: + ego-at-fault collisions and near misses, - adversary-at-fault collisions, "
         "background collisions, off-road, and a realism cost (negative log prior density of the chosen latents). "
-        "Writes OUT/model.zip and OUT/adversary_config.json; prints progress lines.",
+        "Writes OUT/model.zip and OUT/adversary_config.json; prints progress lines."
     )
     p.add_argument("--ego", default="idm", help="ego under test: idm, keep-lane, behavior-aware or an SB3 .zip")
     p.add_argument("--timesteps", type=int, default=20_000, metavar="N", help="agent-slot steps (default 20000)")

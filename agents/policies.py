@@ -34,6 +34,7 @@ from agents.ego_policy import (
     replace_ego,
     unwrapped,
 )
+from generators.errors import BadInput
 
 __all__ = [
     "FASTER",
@@ -98,7 +99,7 @@ class SB3Policy(EgoPolicy):
     def __init__(self, path: str | Path) -> None:
         path = Path(path)
         if not path.is_file():
-            raise ValueError(f"no SB3 model at {path}; pass a .zip written by `tae-stress train-agent`")
+            raise BadInput(f"no SB3 model at {path}; pass a .zip written by `tae-stress train-agent`")
         from stable_baselines3 import DQN, PPO
 
         errors = []
@@ -109,7 +110,7 @@ class SB3Policy(EgoPolicy):
             except Exception as exc:  # noqa: BLE001 - try the next algorithm, report all at the end
                 errors.append(f"{cls.__name__}: {exc}")
         else:
-            raise ValueError(f"{path} is not a PPO or DQN model ({'; '.join(errors)})")
+            raise BadInput(f"{path} is not a PPO or DQN model ({'; '.join(errors)})")
         self.name = f"sb3:{path.name}"
 
     def act(self, obs: np.ndarray, env) -> Any:
@@ -129,4 +130,4 @@ def make_policy(name_or_path: str) -> EgoPolicy:
         return BehaviorAwarePolicy()
     if name_or_path.endswith(".zip") or Path(name_or_path).is_file():
         return SB3Policy(name_or_path)
-    raise ValueError(f"unknown policy {name_or_path!r}; use one of {POLICY_NAMES} or the path of an SB3 .zip model")
+    raise BadInput(f"unknown policy {name_or_path!r}; use one of {POLICY_NAMES} or the path of an SB3 .zip model")

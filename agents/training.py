@@ -1,6 +1,6 @@
 """Stable-Baselines3 training of ego policies (PPO, DQN) in TAE-Stress envs and plain highway-env envs.
 
-Library entry point :func:`train` (configured by :class:`TrainAgentConfig`), command-line hook :func:`add_parser`
+Library entry point :func:`train` (configured by :class:`TrainAgentConfig`), command-line hook :func:`add_arguments`
 (the ``train-agent`` subcommand, handled by :func:`run_from_args`) and :func:`load_policy` for saved models.
 
 A run directory ``OUT`` holds::
@@ -842,16 +842,14 @@ def load_policy(path: str | os.PathLike, env: gym.Env | VecEnv | None = None, de
 
 
 # --- command line ---------------------------------------------------------------------------------------------------
-def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add the ``train-agent`` subcommand to ``subparsers`` (it sets ``func=run_from_args``)."""
-    p = subparsers.add_parser(
-        "train-agent",
-        help="train an ego policy (PPO or DQN, stable-baselines3) in a TAE-Stress or highway-env env",
-        description="Train an ego policy with stable-baselines3 (PPO or DQN, MlpPolicy, highway-env's "
+def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Describe the ``train-agent`` subcommand in ``p`` and add its arguments (it sets ``func=run_from_args``)."""
+    p.description = (
+        "Train an ego policy with stable-baselines3 (PPO or DQN, MlpPolicy, highway-env's "
         "hyperparameters) on the Kinematics observation. Writes OUT/model.zip (final), OUT/best_model.zip and "
         "OUT/evaluations.npz (evaluations on held-out episodes seeded 10000, 10001, ...), OUT/checkpoints/, "
         "OUT/train_config.json and, if tensorboard is installed, OUT/tb. Continue an interrupted or finished "
-        "run with --resume and a larger --timesteps.",
+        "run with --resume and a larger --timesteps."
     )
     p.add_argument("--algo", choices=ALGOS, default="ppo", help="learning algorithm (default ppo)")
     p.add_argument(

@@ -15,6 +15,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
 from generators.atomic_io import atomic_path
+from generators.errors import BadInput
 from generators.tae import TAE, TAEConfig
 
 CHECKPOINT_FORMAT = "tae-stress-tae"
@@ -40,13 +41,13 @@ def read_metadata(path: str | os.PathLike) -> dict:
     """The metadata of a checkpoint; ``ValueError`` names what is wrong with a missing or foreign file."""
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"TAE checkpoint {path} does not exist; train one with `tae-stress train-generator`")
+        raise BadInput(f"TAE checkpoint {path} does not exist; train one with `tae-stress train-generator`")
     with open(path, "rb") as fh:
         head = fh.read(9)
     # safetensors: an 8-byte little-endian header length, then the JSON header; its first byte may be 0x80 too
     looks_safetensors = len(head) == 9 and head[8:9] == b"{"
     if not looks_safetensors and (head[:1] == b"\x80" or head[:2] == b"PK"):
-        raise ValueError(
+        raise BadInput(
             f"{path} is a pickle / torch.save file; TAE checkpoints are safetensors and pickles are never loaded "
             "(they can run arbitrary code)"
         )
@@ -54,14 +55,14 @@ def read_metadata(path: str | os.PathLike) -> dict:
         with safe_open(str(path), framework="pt") as fh:
             header = fh.metadata() or {}
     except (SafetensorError, OSError) as exc:
-        raise ValueError(f"{path} is not a readable safetensors file ({exc}); it may be truncated") from exc
+        raise BadInput(f"{path} is not a readable safetensors file ({exc}); it may be truncated") from exc
     if "tae" not in header:
-        raise ValueError(f"{path} is a safetensors file but not a TAE checkpoint (no 'tae' metadata)")
+        raise BadInput(f"{path} is a safetensors file but not a TAE checkpoint (no 'tae' metadata)")
     meta = json.loads(header["tae"])
     if meta.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} has format {meta.get('format')!r}, expected {CHECKPOINT_FORMAT!r}")
+        raise BadInput(f"{path} has format {meta.get('format')!r}, expected {CHECKPOINT_FORMAT!r}")
     if meta.get("version") != CHECKPOINT_VERSION:
-        raise ValueError(
+        raise BadInput(
             f"{path} is checkpoint version {meta.get('version')!r}; this tae-stress reads {CHECKPOINT_VERSION}"
         )
     return meta
@@ -75,13 +76,13 @@ def load_checkpoint(path: str | os.PathLike) -> tuple[TAE, dict]:
         with safe_open(str(path), framework="pt") as fh:
             tensors = {k: fh.get_tensor(k) for k in fh.keys()}  # noqa: SIM118 (safe_open has no __iter__)
     except (SafetensorError, OSError) as exc:
-        raise ValueError(f"{path}: weights cannot be read ({exc}); the file may be truncated") from exc
+        raise BadInput(f"{path}: weights cannot be read ({exc}); the file may be truncated") from exc
     expected = model.state_dict()
     missing = sorted(set(expected) - set(tensors))
     unexpected = sorted(set(tensors) - set(expected))
     wrong = sorted(k for k in set(expected) & set(tensors) if expected[k].shape != tensors[k].shape)
     if missing or unexpected or wrong:
-        raise ValueError(
+        raise BadInput(
             f"{path} does not match its config: missing {missing[:5]}, unexpected {unexpected[:5]}, "
             f"wrong shapes {wrong[:5]}"
         )

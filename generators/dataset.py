@@ -47,6 +47,7 @@ from safetensors.numpy import load_file, save_file
 from torch.utils.data import Dataset
 
 from generators.atomic_io import atomic_path, atomic_write_json
+from generators.errors import BadInput
 from generators.labels import INTENTIONS
 from generators.windows import (
     FUTURE_STEPS,
@@ -118,16 +119,16 @@ def read_shard(path: Path) -> dict[str, np.ndarray]:
     """Load a shard; raise ``ValueError`` naming the file if it is missing, truncated or lacks arrays."""
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"shard {path} does not exist; the dataset is incomplete (rerun with --resume)")
+        raise BadInput(f"shard {path} does not exist; the dataset is incomplete (rerun with --resume)")
     try:
         arrays = load_file(str(path))
     except (SafetensorError, OSError, ValueError) as exc:
-        raise ValueError(
+        raise BadInput(
             f"shard {path} is not a readable safetensors file ({exc}); delete it and rerun with --resume"
         ) from exc
     missing = [k for k in REQUIRED_ARRAYS if k not in arrays]
     if missing:
-        raise ValueError(f"shard {path} lacks arrays {missing}; it was not written by this version of tae-stress")
+        raise BadInput(f"shard {path} lacks arrays {missing}; it was not written by this version of tae-stress")
     return arrays
 
 
@@ -226,18 +227,18 @@ def load_manifest(root: Path) -> dict:
     """Read and check a dataset manifest; errors name the problem and the fix."""
     path = Path(root) / MANIFEST_NAME
     if not path.is_file():
-        raise ValueError(
+        raise BadInput(
             f"{root} is not a tae-stress dataset: {MANIFEST_NAME} is missing (make one with "
             "`tae-stress data synth` or `tae-stress data import`, or finish an interrupted one with --resume)"
         )
     try:
         manifest = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{path} is not valid JSON ({exc})") from exc
+        raise BadInput(f"{path} is not valid JSON ({exc})") from exc
     if manifest.get("format") != "tae-stress-windows":
-        raise ValueError(f"{path} is not a tae-stress dataset manifest (format={manifest.get('format')!r})")
+        raise BadInput(f"{path} is not a tae-stress dataset manifest (format={manifest.get('format')!r})")
     if manifest.get("schema_version") != SCHEMA_VERSION:
-        raise ValueError(
+        raise BadInput(
             f"{path} has schema version {manifest.get('schema_version')!r}, this tae-stress reads {SCHEMA_VERSION}; "
             "regenerate the dataset"
         )
@@ -247,12 +248,12 @@ def load_manifest(root: Path) -> dict:
 def load_split(root: Path, split: str) -> dict[str, np.ndarray]:
     """All windows of one split concatenated: the arrays of the shard table, first axis = window."""
     if split not in SPLITS:
-        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+        raise BadInput(f"split must be one of {SPLITS}, got {split!r}")
     root = Path(root)
     manifest = load_manifest(root)
     parts = [read_shard(root / s["file"]) for s in manifest["shards"] if s["split"] == split]
     if not parts:
-        raise ValueError(f"dataset {root} has no scenes in split {split!r}; make it with more scenes")
+        raise BadInput(f"dataset {root} has no scenes in split {split!r}; make it with more scenes")
     keys = sorted(set.intersection(*(set(p) for p in parts)))
     return {k: np.concatenate([p[k] for p in parts]) for k in keys}
 

@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
+from generators.errors import BadInput
+
 HISTOGRAM_BINS = 40
 
 
@@ -39,7 +41,7 @@ def fit_headways(headways_s: np.ndarray, bins: int = HISTOGRAM_BINS) -> dict:
     h = np.asarray(headways_s, dtype=np.float64)
     h = h[np.isfinite(h) & (h > 0)]
     if h.size < 10:
-        raise ValueError(f"need at least 10 positive finite headways to fit, got {h.size}")
+        raise BadInput(f"need at least 10 positive finite headways to fit, got {h.size}")
     lo, hi = np.quantile(h, [0.005, 0.995])
     edges = np.linspace(lo, hi, bins + 1)
     counts, _ = np.histogram(h, bins=edges)
@@ -73,13 +75,13 @@ def read_headway_column(path: str | Path) -> np.ndarray:
 
     path = Path(path)
     if not path.exists():
-        raise ValueError(f"{path} does not exist")
+        raise BadInput(f"{path} does not exist")
     if path.suffix == ".parquet":
         frame = pd.read_parquet(path, columns=["time_headway"])
     else:
         frame = pd.read_csv(path)
     if "time_headway" not in frame.columns:
-        raise ValueError(f"{path} has no 'time_headway' column (columns: {list(frame.columns)[:12]}...)")
+        raise BadInput(f"{path} has no 'time_headway' column (columns: {list(frame.columns)[:12]}...)")
     h = pd.to_numeric(frame["time_headway"], errors="coerce").to_numpy(np.float64)
     return h[(h > 0) & (h < 9999)]
 
@@ -93,7 +95,7 @@ def load_headway_prior(path: str | Path | None = None) -> dict:
     prior = json.loads(text)
     for key in ("mu", "sigma"):
         if key not in prior.get("lognormal", {}):
-            raise ValueError(f"headway prior {path or 'bundled'} lacks lognormal.{key}; remake it with fit-headway")
+            raise BadInput(f"headway prior {path or 'bundled'} lacks lognormal.{key}; remake it with fit-headway")
     return prior
 
 

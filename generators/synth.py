@@ -27,6 +27,7 @@ from highway_env.vehicle.objects import Obstacle
 
 from generators import dataset as ds
 from generators.atomic_io import atomic_write_json
+from generators.errors import BadInput
 from generators.headway_fit import load_headway_prior
 from generators.lane_graph import from_highway_network
 from generators.population import PopulationVehicle, driver_table, sample_driver
@@ -59,15 +60,15 @@ class SynthConfig:
 
     def __post_init__(self) -> None:
         if not isinstance(self.scenes, int) or self.scenes < 1:
-            raise ValueError(f"scenes must be an integer >= 1, got {self.scenes!r}")
+            raise BadInput(f"scenes must be an integer >= 1, got {self.scenes!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+            raise BadInput(f"seed must be a non-negative integer, got {self.seed!r}")
         if self.scenario not in SCENARIOS:
-            raise ValueError(f"scenario must be one of {SCENARIOS}, got {self.scenario!r}")
+            raise BadInput(f"scenario must be one of {SCENARIOS}, got {self.scenario!r}")
         if not 5.0 <= self.duration_s <= 3600.0:
-            raise ValueError(f"duration_s must be within [5, 3600] s, got {self.duration_s!r}")
+            raise BadInput(f"duration_s must be within [5, 3600] s, got {self.duration_s!r}")
         if not 0.0 <= self.warmup_s <= 600.0:
-            raise ValueError(f"warmup_s must be within [0, 600] s, got {self.warmup_s!r}")
+            raise BadInput(f"warmup_s must be within [0, 600] s, got {self.warmup_s!r}")
         WindowConfig(stride_steps=self.stride_steps)
 
     def scene_scenario(self, index: int) -> str:
@@ -329,11 +330,11 @@ def synthesize(
     job_path = root / JOB_FILE
     if root.exists() and any(root.iterdir()):
         if not resume:
-            raise ValueError(
+            raise BadInput(
                 f"{root} is not empty; pass --resume to finish the job there, or choose an empty --out directory"
             )
         if not job_path.is_file():
-            raise ValueError(
+            raise BadInput(
                 f"{root} holds no synth job ({JOB_FILE} is missing); --resume needs a directory "
                 "made by `tae-stress data synth`"
             )
@@ -344,7 +345,7 @@ def synthesize(
                 for k in set(previous["config"]) | set(job["config"])
                 if previous["config"].get(k) != job["config"].get(k)
             )
-            raise ValueError(
+            raise BadInput(
                 f"--resume with different settings than the job in {root}: {diff or ['headway prior']} "
                 "differ; rerun with the original settings or use a new --out directory"
             )

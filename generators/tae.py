@@ -27,7 +27,7 @@ The user's aggressiveness score is -u (higher = more aggressive, in prior-sigma 
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
@@ -77,18 +77,52 @@ class TAEConfig:
         intention_prior: class frequencies of keep, left, right (the categorical prior).
     """
 
-    variant: str = "tae"
+    variant: str = field(
+        default="tae",
+        metadata={
+            "choices": VARIANTS,
+            "help": "tae, or vanilla (the baseline AAE: one Gaussian latent, no semi-supervision)",
+        },
+    )
     feature_dim: int = 128
-    actor_channels: int = 32
-    lane_dim: int = 32
+    actor_channels: int = field(default=32, metadata={"help": "channels of the history CNN (default 32)"})
+    lane_dim: int = field(default=32, metadata={"help": "lane-node feature size (default 32)"})
     lane_layers: int = 2
     gauss_dim: int = 6
     decoder_hidden: int = 128
     decoder_context_dim: int = 16
-    decoder_headway_input: bool = False
-    desired_speed_margin: float = 0.0
-    braking_relax_s: float = 0.0
-    braking_urgency_power: float = 0.0
+    decoder_headway_input: bool = field(
+        default=False,
+        metadata={
+            "negatable": True,
+            "help": "let the decoder's layers also see the aggressiveness score, not only the rollout's headway "
+            "(default off; the bundled checkpoint's recipe turns it on, see the README)",
+        },
+    )
+    desired_speed_margin: float = field(
+        default=0.0,
+        metadata={
+            "help": "centre of the decoded desired speed above the present speed, m/s (default 0; the decoder moves "
+            "it by up to +-5)"
+        },
+    )
+    braking_relax_s: float = field(
+        default=0.0,
+        metadata={
+            "flag": "--braking-relax",
+            "help": "longest relaxation time of the car-following rollout when slowing down, s (default 0: the "
+            "decoded one either way; else 0.3 to 5)",
+        },
+    )
+    braking_urgency_power: float = field(
+        default=0.0,
+        metadata={
+            "flag": "--braking-urgency",
+            "metavar": "P",
+            "help": "slowing down, the rollout's relaxation time is multiplied by (target speed / speed)^P: gentle "
+            "when a little too fast, prompt when far too fast for the gap (default 0: off; else up to 4)",
+        },
+    )
     future_steps: int = 30
     history_steps: int = 20
     agg_mu: float = 1.0

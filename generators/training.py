@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +32,7 @@ from torch import nn
 from torch.nn import functional as fnn
 
 from generators import __version__
+from generators.errors import BadInput
 from generators.tae import N_INTENTIONS, TAE, TAEConfig, leader_state
 
 DIVERSITY_REMAINING = ("encoded", "prior")
@@ -66,49 +67,80 @@ class TrainConfig:
         seed: seed of initialization, shuffling and prior sampling.
     """
 
-    epochs: int = 30
-    batch_size: int = 32
+    epochs: int = field(default=30, metadata={"help": "epochs (default 30, as the paper)"})
+    batch_size: int = field(default=32, metadata={"help": "mini-batch size (default 32, as the paper)"})
     lr_pred: float = 1e-4
     lr_adv: float = 1e-5
     lr_disc: float = 1e-5
     lr_semi: float = 5e-5
-    diversity_epochs: int = 5
-    polish_epochs: int = 0
-    diversity_weight: float = 1.0
+    diversity_epochs: int = field(default=5, metadata={"help": "final epochs with the diversity loss (default 5)"})
+    polish_epochs: int = field(
+        default=0,
+        metadata={"help": "final epochs after the diversity stage with the diversity loss off again (default 0)"},
+    )
+    diversity_weight: float = field(default=1.0, metadata={"help": "weight of the diversity loss (default 1)"})
     diversity_sigma: float = 100.0
     diversity_detach_anchor: bool = True
-    diversity_remaining: str = "encoded"
-    diversity_agents: str = "all"
-    diversity_decoder_only: bool = False
-    lr_decay_epochs: int = 0
-    teacher_forcing: float = 1.0
-    seed: int = 0
+    diversity_remaining: str = field(
+        default="encoded",
+        metadata={
+            "choices": DIVERSITY_REMAINING,
+            "help": "remaining latent of the five edited behaviors in the diversity loss: the encoded one (prediction "
+            "modes) or prior samples (as generation draws them); default encoded",
+        },
+    )
+    diversity_agents: str = field(
+        default="all",
+        metadata={
+            "choices": DIVERSITY_AGENTS,
+            "help": "windows whose six behaviors the diversity loss spreads: all, those with a leader (where a headway "
+            "edit can act) or those with a headway label (steady following); default all",
+        },
+    )
+    diversity_decoder_only: bool = field(
+        default=False,
+        metadata={
+            "help": "the diversity loss moves only the decoder, not the feature extractor and encoder (default: all)"
+        },
+    )
+    lr_decay_epochs: int = field(
+        default=0,
+        metadata={"help": "final epochs over which all learning rates decay to zero on a cosine (default 0: constant)"},
+    )
+    teacher_forcing: float = field(
+        default=1.0,
+        metadata={
+            "help": "share of labelled windows decoded with their labels instead of the encoder's behavior latents "
+            "(default 1; the rest teach the decoder to predict from what the encoder infers)"
+        },
+    )
+    seed: int = field(default=0, metadata={"help": "seed of initialization, shuffling and prior samples"})
 
     def __post_init__(self) -> None:
         if not isinstance(self.epochs, int) or self.epochs < 1:
-            raise ValueError(f"epochs must be an integer >= 1, got {self.epochs!r}")
+            raise BadInput(f"epochs must be an integer >= 1, got {self.epochs!r}")
         if not isinstance(self.batch_size, int) or self.batch_size < 2:
-            raise ValueError(f"batch_size must be an integer >= 2, got {self.batch_size!r}")
+            raise BadInput(f"batch_size must be an integer >= 2, got {self.batch_size!r}")
         for name in ("lr_pred", "lr_adv", "lr_disc", "lr_semi", "diversity_sigma"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+                raise BadInput(f"{name} must be > 0, got {getattr(self, name)!r}")
         if not self.diversity_weight >= 0:
-            raise ValueError(f"diversity_weight must be >= 0, got {self.diversity_weight!r}")
+            raise BadInput(f"diversity_weight must be >= 0, got {self.diversity_weight!r}")
         if not 0.0 <= self.teacher_forcing <= 1.0:
-            raise ValueError(f"teacher_forcing must be within [0, 1], got {self.teacher_forcing!r}")
+            raise BadInput(f"teacher_forcing must be within [0, 1], got {self.teacher_forcing!r}")
         if not 0 <= self.diversity_epochs <= self.epochs:
-            raise ValueError(f"diversity_epochs must be within [0, epochs={self.epochs}], got {self.diversity_epochs}")
+            raise BadInput(f"diversity_epochs must be within [0, epochs={self.epochs}], got {self.diversity_epochs}")
         if not (isinstance(self.polish_epochs, int) and 0 <= self.polish_epochs <= self.epochs - self.diversity_epochs):
-            raise ValueError(
+            raise BadInput(
                 f"polish_epochs must be within [0, epochs - diversity_epochs = {self.epochs - self.diversity_epochs}]"
                 f", got {self.polish_epochs!r}"
             )
         if not (isinstance(self.lr_decay_epochs, int) and 0 <= self.lr_decay_epochs <= self.epochs):
-            raise ValueError(f"lr_decay_epochs must be within [0, epochs={self.epochs}], got {self.lr_decay_epochs!r}")
+            raise BadInput(f"lr_decay_epochs must be within [0, epochs={self.epochs}], got {self.lr_decay_epochs!r}")
         if self.diversity_agents not in DIVERSITY_AGENTS:
-            raise ValueError(f"diversity_agents must be one of {DIVERSITY_AGENTS}, got {self.diversity_agents!r}")
+            raise BadInput(f"diversity_agents must be one of {DIVERSITY_AGENTS}, got {self.diversity_agents!r}")
         if self.diversity_remaining not in DIVERSITY_REMAINING:
-            raise ValueError(
+            raise BadInput(
                 f"diversity_remaining must be one of {DIVERSITY_REMAINING}, got {self.diversity_remaining!r}"
             )
 
@@ -405,8 +437,8 @@ class TAETrainer:
             prefix = f"opt.{name}."
             for key, value in tensors.items():
                 if key.startswith(prefix):
-                    i, field = key[len(prefix) :].split(".", 1)
-                    state.setdefault(int(i), {})[field] = value
+                    i, entry = key[len(prefix) :].split(".", 1)
+                    state.setdefault(int(i), {})[entry] = value
             sd["state"] = state
             opt.load_state_dict(sd)
         self.generator.set_state(tensors["generator"])
@@ -416,7 +448,7 @@ def prior_from_labels(headway_labels: np.ndarray, intention_labels: np.ndarray) 
     """Log-normal (mu, sigma of ln s) of the labelled headways and the intention class frequencies."""
     h = headway_labels[np.isfinite(headway_labels) & (headway_labels > 0)].astype(np.float64)
     if h.size < 10:
-        raise ValueError(f"need at least 10 headway labels to fit the aggressiveness prior, got {h.size}")
+        raise BadInput(f"need at least 10 headway labels to fit the aggressiveness prior, got {h.size}")
     logs = np.log(h)
     counts = np.array([(intention_labels == k).sum() for k in range(N_INTENTIONS)], dtype=np.float64) + 1.0
     return {
@@ -529,7 +561,7 @@ def train_generator(
         with safe_open(str(state_path), framework="pt") as fh:
             meta = json.loads(fh.metadata()["state"])
         if meta["run"] != run_id:
-            raise ValueError(
+            raise BadInput(
                 f"--resume: {state_path} was made with other settings or data; rerun with the original "
                 "settings or delete it"
             )
@@ -537,12 +569,12 @@ def train_generator(
         log = meta["log"]
         start_epoch = meta["epoch"] + 1
     elif not resume and state_path.exists():
-        raise ValueError(f"{state_path} exists from an earlier run; pass --resume to continue it or delete it")
+        raise BadInput(f"{state_path} exists from an earlier run; pass --resume to continue it or delete it")
     n = train["target_fut"].shape[0]
     bs = train_config.batch_size
     steps = n // bs
     if steps < 1:
-        raise ValueError(f"the training split has {n} windows, fewer than one batch of {bs}")
+        raise BadInput(f"the training split has {n} windows, fewer than one batch of {bs}")
     for epoch in range(start_epoch, train_config.epochs):
         diversity = train_config.in_diversity_stage(epoch)
         order = torch.randperm(n, generator=trainer.generator)

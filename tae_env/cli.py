@@ -1,177 +1,64 @@
-"""The ``tae-stress`` command line."""
+"""The ``tae-stress`` command line: a thin dispatcher above every layer.
+
+Building the top-level parser imports no subcommand's module: each subcommand's arguments are added by its builder
+(``"module:function"`` or a function here) only when that subcommand is parsed or its ``--help`` is asked, so
+``tae-stress --help`` loads neither torch nor stable-baselines3. Bad input (:class:`generators.errors.BadInput`) exits
+with status 2 and its message; any other exception shows its traceback.
+"""
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
+import importlib
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
+from generators.errors import BadInput, user_input
+from generators.labels import INTENTIONS
 from tae_env.config import json_dict_arg
 
-
-def _print_stats(manifest: dict) -> None:
-    """Print a dataset's statistics as a short markdown summary."""
-    st = manifest["stats"]
-    print(f"\nDataset: {manifest['source']}  (schema v{manifest['schema_version']}, {manifest['frequency_hz']} Hz)")
-    print(f"windows: {st['windows']}  per split: {st['per_split_windows']}")
-    print("\n| label | labelled windows |\n|---|---|")
-    print(f"| time headway (steady following) | {st['headway_label_rate']:.1%} |")
-    print(f"| intention (clear over 5 s) | {st['intention_label_rate']:.1%} |")
-    bal = st["intention_balance"]
-    counts = st["intention_counts"]
-    print("\n| intention | windows | share of labelled |\n|---|---|---|")
-    for name in ("keep", "left", "right"):
-        print(f"| {name} | {counts[name]} | {bal[name]:.1%} |")
-    if "headway_s" in st:
-        h = st["headway_s"]
-        print(
-            f"\ntime headway labels (s): median {h['median']:.2f}, mean {h['mean']:.2f}, std {h['std']:.2f}, "
-            f"5-95% [{h['p05']:.2f}, {h['p95']:.2f}], log-normal mu {h['lognormal_mu']:.3f} "
-            f"sigma {h['lognormal_sigma']:.3f}"
-        )
-    prior = manifest.get("headway_prior")
-    if prior:
-        ln, ga, no = prior["lognormal"], prior["gamma"], prior["normal"]
-        print(f"\nDesired-headway prior ({prior.get('source', '')}):")
-        print("| fit | parameters | KL | SSE |\n|---|---|---|---|")
-        print(f"| log-normal | mu {ln['mu']:.3f}, sigma {ln['sigma']:.3f} | {ln['kl']:.4f} | {ln['sse']:.4f} |")
-        print(f"| gamma | shape {ga['shape']:.2f}, scale {ga['scale']:.3f} | {ga['kl']:.4f} | {ga['sse']:.4f} |")
-        print(f"| normal | mean {no['mean']:.2f}, std {no['std']:.2f} | {no['kl']:.4f} | {no['sse']:.4f} |")
+Builder = Callable[[argparse.ArgumentParser], object] | str
 
 
-def _cmd_synth(args: argparse.Namespace) -> int:
-    from generators.synth import SynthConfig, synthesize
+class LazyParser(argparse.ArgumentParser):
+    """An argument parser whose arguments ``build(parser)`` adds on first use (parsing, usage or help).
 
-    config = SynthConfig(
-        scenes=args.scenes, seed=args.seed, scenario=args.scenario, duration_s=args.duration, stride_steps=args.stride
-    )
-    manifest = synthesize(
-        args.out,
-        config,
-        workers=args.workers,
-        resume=args.resume,
-        progress=not args.quiet,
-        prior_path=args.headway_prior,
-    )
-    _print_stats(manifest)
-    print(f"\nwrote {args.out}/manifest.json")
-    return 0
+    ``build`` is a function or ``"module:function"``, imported then.
+    """
 
+    def __init__(self, *args, build: Builder | None = None, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._build = build
 
-def _cmd_import(args: argparse.Namespace) -> int:
-    from generators.real_data import import_dataset
+    def ensure_built(self) -> LazyParser:
+        """Add the arguments now if they are not there yet; returns the parser."""
+        build, self._build = self._build, None
+        if isinstance(build, str):
+            module, _, function = build.partition(":")
+            build = getattr(importlib.import_module(module), function)
+        if build is not None:
+            build(self)
+        return self
 
-    manifest = import_dataset(args.format, args.path, args.out, seed=args.seed, progress=not args.quiet)
-    _print_stats(manifest)
-    print(f"\nwrote {args.out}/manifest.json")
-    return 0
+    def parse_known_args(self, args=None, namespace=None):
+        return super(LazyParser, self.ensure_built()).parse_known_args(args, namespace)
 
+    def format_usage(self) -> str:
+        return super(LazyParser, self.ensure_built()).format_usage()
 
-def _cmd_stats(args: argparse.Namespace) -> int:
-    from generators.dataset import load_manifest
-
-    _print_stats(load_manifest(Path(args.dir)))
-    return 0
+    def format_help(self) -> str:
+        return super(LazyParser, self.ensure_built()).format_help()
 
 
-def _cmd_fit_headway(args: argparse.Namespace) -> int:
-    from generators.atomic_io import atomic_write_json
-    from generators.headway_fit import fit_headways, plot_fits, read_headway_column
-
-    headways = read_headway_column(args.path)
-    fit = fit_headways(headways)
-    fit["source"] = args.source or str(args.path)
-    if args.out:
-        atomic_write_json(Path(args.out), fit)
-    if args.plot:
-        print(f"wrote {plot_fits(headways, fit, args.plot)}", file=sys.stderr)
-    print(json.dumps(fit, indent=2, sort_keys=True))
-    return 0
+def _command() -> str:
+    return "tae-stress " + " ".join(sys.argv[1:])
 
 
-def _cmd_train_generator(args: argparse.Namespace) -> int:
-    import torch
-
-    from generators.training import TrainConfig, train_generator
-
-    torch.set_num_threads(args.threads)
-    config = TrainConfig(
-        epochs=args.epochs,
-        batch_size=args.batch_size,
-        seed=args.seed,
-        diversity_epochs=min(args.diversity_epochs, args.epochs),
-        polish_epochs=args.polish_epochs,
-        teacher_forcing=args.teacher_forcing,
-        diversity_weight=args.diversity_weight,
-        diversity_remaining=args.diversity_remaining,
-        diversity_agents=args.diversity_agents,
-        diversity_decoder_only=args.diversity_decoder_only,
-        lr_decay_epochs=min(args.lr_decay_epochs, args.epochs),
-    )
-    overrides = {
-        "actor_channels": args.actor_channels,
-        "lane_dim": args.lane_dim,
-        "variant": args.variant,
-        "decoder_headway_input": args.decoder_headway_input,
-        "desired_speed_margin": args.desired_speed_margin,
-        "braking_relax_s": args.braking_relax,
-        "braking_urgency_power": args.braking_urgency,
-    }
-    meta = train_generator(
-        args.data,
-        args.out,
-        config,
-        overrides,
-        resume=args.resume,
-        progress=not args.quiet,
-        max_train_windows=args.max_train_windows,
-    )
-    print(json.dumps({"checkpoint": str(args.out), "metrics": meta["metrics"]}, indent=2))
-    return 0
-
-
-def _cmd_eval_generator(args: argparse.Namespace) -> int:
-    import tempfile
-
-    import torch
-
-    from generators import dataset as ds
-    from generators.atomic_io import atomic_write_json
-    from generators.checkpoint import load_checkpoint
-    from generators.evaluation import evaluate, evaluate_real_pairs, markdown_table
-    from generators.model_store import default_checkpoint_path
-
-    torch.set_num_threads(args.threads)
-    ckpt = args.ckpt or str(default_checkpoint_path())
-    models = {"tae": load_checkpoint(ckpt)[0]}
-    for name, path in (("tae_no_diversity", args.no_diversity), ("vanilla_aae", args.vanilla)):
-        if path:
-            models[name] = load_checkpoint(path)[0]
-    arrays = ds.load_split(args.data, args.split)
-    result = {
-        "command": "tae-stress " + " ".join(sys.argv[1:]),
-        "checkpoint": ckpt,
-        "data": args.data,
-        "split": args.split,
-        **evaluate(models, arrays, seed=args.seed, max_windows=args.max_windows, dpgmm_repeats=args.dpgmm_repeats),
-    }
-    if args.ngsim_pairs:
-        with tempfile.TemporaryDirectory() as tmp:
-            result["real_data"] = evaluate_real_pairs(models["tae"], args.ngsim_pairs, f"{tmp}/pairs")
-    print(markdown_table(result))
-    if "real_data" in result:
-        r = result["real_data"]
-        print(
-            f"\nNGSIM I-80 pairs, test split ({r['windows']} windows, longitudinal): TAE ADE {r['tae']['ade_m']:.2f} "
-            f"FDE {r['tae']['fde_m']:.2f} m; constant velocity ADE {r['constant_velocity']['ade_m']:.2f} "
-            f"FDE {r['constant_velocity']['fde_m']:.2f} m"
-        )
-    if args.json:
-        atomic_write_json(Path(args.json), result)
-        print(f"\nwrote {args.json}")
-    return 0
+def _doc_description(module_name: str, paragraphs: int) -> str:
+    """The first ``paragraphs`` paragraphs of a module's docstring as one line (reST literals unquoted)."""
+    doc = importlib.import_module(module_name).__doc__ or ""
+    return " ".join(p.replace("``", "").replace("\n", " ") for p in doc.split("\n\n")[:paragraphs])
 
 
 def _cmd_eval_agent(args: argparse.Namespace) -> int:
@@ -186,11 +73,17 @@ def _cmd_eval_agent(args: argparse.Namespace) -> int:
         if args.intention is not None:
             behavior["intention"] = args.intention
     elif args.offset is not None or args.intention is not None:
-        raise ValueError("--offset and --intention need --behavior sweep")
+        raise BadInput("--offset and --intention need --behavior sweep; add --behavior sweep or drop them")
     env_config = json_dict_arg(args.env_config)
-    config = AgentEvalConfig(
-        policy=args.policy, env=args.env, behavior=behavior, episodes=args.episodes, seed=args.seed, config=env_config
-    )
+    with user_input():
+        config = AgentEvalConfig(
+            policy=args.policy,
+            env=args.env,
+            behavior=behavior,
+            episodes=args.episodes,
+            seed=args.seed,
+            config=env_config,
+        )
     result = evaluate(config, workers=args.workers, progress=not args.quiet)
     result["command"] = "tae-stress " + " ".join(sys.argv[1:])
     from tae_env import ENV_IDS
@@ -229,7 +122,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def _cmd_benchmark(args: argparse.Namespace) -> int:
     """Run the ``benchmarks`` module a ``bench`` subcommand was registered with (its ``run(args, command=...)``)."""
-    args.benchmark.run(args, command="tae-stress " + " ".join(sys.argv[1:]))
+    args.benchmark.run(args, command=_command())
     return 0
 
 
@@ -246,258 +139,47 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     from benchmarks.sweep import run
 
     try:
-        run(args, command="tae-stress " + " ".join(sys.argv[1:]))
+        run(args, command=_command())
     except KeyboardInterrupt:
         print("tae-stress: interrupted; finished episodes are kept, rerun the same command to go on", file=sys.stderr)
         return 130
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``tae-stress`` (subcommands below)."""
-    parser = argparse.ArgumentParser(
-        prog="tae-stress",
-        description="Stress-test driving planners and RL ego policies in highway-env traffic driven by TAE. "
-        "In Python: `import tae_env; gym.make('TAE-Stress-v0')`. Try one episode with `tae-stress demo`. "
-        "Datasets for TAE: `tae-stress data synth` (synthetic highway-env population calibrated on NGSIM) and "
-        "`tae-stress data import` (NGSIM, highD, car-following pairs).",
-    )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    data = sub.add_parser(
-        "data",
-        help="make, import and inspect TAE training datasets",
-        description="Make, import and inspect TAE training datasets (one versioned format).",
-    )
-    dsub = data.add_subparsers(dest="data_command", metavar="DATA_COMMAND", required=True)
-
-    synth = dsub.add_parser(
-        "synth",
-        help="generate a synthetic naturalistic dataset with highway-env",
-        description="Roll out highway-env scenes with a heterogeneous driver population (desired time headways "
-        "from a log-normal fitted to NGSIM I-80), record every vehicle at 10 Hz and cut labelled windows "
-        "(2 s history, 3 s future, 8 neighbours, lane graph). Prints label rates and headway statistics.",
-    )
-    synth.add_argument(
-        "--out", required=True, help="output dataset directory (empty, or an interrupted job with --resume)"
-    )
-    synth.add_argument("--scenes", type=int, default=20, help="number of scenes, 60 s each (default 20)")
-    synth.add_argument("--seed", type=int, default=0, help="root seed; same seed, same bytes (default 0)")
-    synth.add_argument(
-        "--scenario",
-        choices=["highway", "merge", "mixed"],
-        default="highway",
-        help="road layout: highway, merge (on-ramp), or mixed (alternating) (default highway)",
-    )
-    synth.add_argument("--duration", type=float, default=60.0, help="recorded seconds per scene (default 60)")
-    synth.add_argument(
-        "--stride", type=int, default=5, help="frames between windows of one vehicle (default 5 = 0.5 s)"
-    )
-    synth.add_argument(
-        "--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes (default: min(2, CPUs))"
-    )
-    synth.add_argument("--resume", action="store_true", help="finish an interrupted job in --out")
-    synth.add_argument(
-        "--headway-prior",
-        default=None,
-        help="headway-prior JSON from `data fit-headway` (default: the bundled NGSIM I-80 fit)",
-    )
-    synth.add_argument("--quiet", action="store_true", help="no progress bar")
-    synth.set_defaults(func=_cmd_synth)
-
-    imp = dsub.add_parser(
-        "import",
-        help="import real trajectories (NGSIM, highD, car-following pairs) into the dataset format",
-        description="Convert real trajectory files into the dataset format: NGSIM 18- and 25-column layouts "
-        "(feet to metres, 10 Hz, smoothing), highD recordings (tracks, tracksMeta, recordingMeta), and "
-        "car-following pair CSVs or the tidy NGSIM pair table.",
-    )
-    imp.add_argument("--format", required=True, choices=["ngsim", "highd", "cf-pairs"], help="input layout")
-    imp.add_argument("path", help="input file or directory")
-    imp.add_argument("--out", required=True, help="output dataset directory")
-    imp.add_argument("--seed", type=int, default=0, help="seed of the scene-to-split assignment (default 0)")
-    imp.add_argument("--quiet", action="store_true", help="no progress bar")
-    imp.set_defaults(func=_cmd_import)
-
-    stats = dsub.add_parser("stats", help="print a dataset's label rates and headway statistics")
-    stats.add_argument("dir", help="dataset directory")
-    stats.set_defaults(func=_cmd_stats)
-
-    fit = dsub.add_parser(
-        "fit-headway",
-        help="fit log-normal, gamma and normal distributions to observed time headways",
-        description="Fit the desired-headway prior of the synthetic population from a table with a time_headway "
-        "column (csv, csv.gz or parquet), reporting KL divergence and SSE of each fit against the histogram.",
-    )
-    fit.add_argument("path", help="table with a time_headway column (s)")
-    fit.add_argument("--out", help="write the fit as JSON here")
-    fit.add_argument("--source", help="description of the data, stored in the JSON")
-    fit.add_argument("--plot", help="also draw the histogram and the three fits to this PNG")
-    fit.set_defaults(func=_cmd_fit_headway)
-
-    tg = sub.add_parser(
-        "train-generator",
-        help="train TAE on a dataset (Algorithm 1 of the paper)",
-        description="Train TAE: adversarial, discrimination, semi-supervised and prediction phases per mini-batch "
-        "with the paper's learning rates, then a diversity stage. Writes a safetensors checkpoint with JSON "
-        "metadata; the training state is saved every epoch so --resume continues an interrupted run exactly. "
-        "The bundled checkpoint's recipe: --epochs 8 --diversity-epochs 2 --lr-decay-epochs 2 --seed 0 --threads 1 "
-        "--decoder-headway-input --desired-speed-margin 5 --teacher-forcing 0.5 --braking-urgency 1 "
-        "--diversity-weight 0.03 --diversity-agents labelled (on `data synth --scenes 40 --seed 0 --scenario mixed`).",
-    )
-    tg.add_argument("--data", required=True, help="dataset directory (from `tae-stress data synth` or `data import`)")
-    tg.add_argument("--out", required=True, help="checkpoint file to write (.safetensors)")
-    tg.add_argument("--epochs", type=int, default=30, help="epochs (default 30, as the paper)")
-    tg.add_argument("--diversity-epochs", type=int, default=5, help="final epochs with the diversity loss (default 5)")
-    tg.add_argument(
-        "--polish-epochs",
-        type=int,
-        default=0,
-        help="final epochs after the diversity stage with the diversity loss off again (default 0)",
-    )
-    tg.add_argument("--batch-size", type=int, default=32, help="mini-batch size (default 32, as the paper)")
-    tg.add_argument("--diversity-weight", type=float, default=1.0, help="weight of the diversity loss (default 1)")
-    tg.add_argument(
-        "--diversity-remaining",
-        choices=["encoded", "prior"],
-        default="encoded",
-        help="remaining latent of the five edited behaviors in the diversity loss: the encoded one (prediction "
-        "modes) or prior samples (as generation draws them); default encoded",
-    )
-    tg.add_argument(
-        "--diversity-agents",
-        choices=["all", "leader", "labelled"],
-        default="all",
-        help="windows whose six behaviors the diversity loss spreads: all, those with a leader (where a headway "
-        "edit can act) or those with a headway label (steady following); default all",
-    )
-    tg.add_argument(
-        "--diversity-decoder-only",
-        action="store_true",
-        help="the diversity loss moves only the decoder, not the feature extractor and encoder (default: all)",
-    )
-    tg.add_argument(
-        "--lr-decay-epochs",
-        type=int,
-        default=0,
-        help="final epochs over which all learning rates decay to zero on a cosine (default 0: constant)",
-    )
-    tg.add_argument(
-        "--teacher-forcing",
-        type=float,
-        default=1.0,
-        help="share of labelled windows decoded with their labels instead of the encoder's behavior latents "
-        "(default 1; the rest teach the decoder to predict from what the encoder infers)",
-    )
-    tg.add_argument("--seed", type=int, default=0, help="seed of initialization, shuffling and prior samples")
-    tg.add_argument(
-        "--variant",
-        choices=["tae", "vanilla"],
-        default="tae",
-        help="tae, or vanilla (the baseline AAE: one Gaussian latent, no semi-supervision)",
-    )
-    tg.add_argument("--actor-channels", type=int, default=32, help="channels of the history CNN (default 32)")
-    tg.add_argument("--lane-dim", type=int, default=32, help="lane-node feature size (default 32)")
-    tg.add_argument(
-        "--decoder-headway-input",
-        action=argparse.BooleanOptionalAction,
-        default=False,
-        help="let the decoder's layers also see the aggressiveness score, not only the rollout's headway (default "
-        "off; the bundled checkpoint's recipe turns it on, see the README)",
-    )
-    tg.add_argument(
-        "--desired-speed-margin",
-        type=float,
-        default=0.0,
-        help="centre of the decoded desired speed above the present speed, m/s (default 0; the decoder moves it by "
-        "up to +-5)",
-    )
-    tg.add_argument(
-        "--braking-relax",
-        type=float,
-        default=0.0,
-        help="longest relaxation time of the car-following rollout when slowing down, s (default 0: the decoded "
-        "one either way; else 0.3 to 5)",
-    )
-    tg.add_argument(
-        "--braking-urgency",
-        type=float,
-        default=0.0,
-        metavar="P",
-        help="slowing down, the rollout's relaxation time is multiplied by (target speed / speed)^P: gentle when a "
-        "little too fast, prompt when far too fast for the gap (default 0: off; else up to 4)",
-    )
-    tg.add_argument("--max-train-windows", type=int, default=None, help="use only the first N training windows")
-    tg.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1), help="torch CPU threads")
-    tg.add_argument("--resume", action="store_true", help="continue an interrupted run with the same settings")
-    tg.add_argument("--quiet", action="store_true", help="no progress output")
-    tg.set_defaults(func=_cmd_train_generator)
-
-    ev = sub.add_parser(
-        "eval-generator",
-        help="evaluate a TAE checkpoint against baselines on a dataset's test split",
-        description="Prediction (ADE/FDE, minADE/minFDE over 6 modes), behavior prediction (intention accuracy, "
-        "aggressiveness MSE), DPGMM generation diversity, controllability, against constant velocity and, if "
-        "given, a vanilla AAE and TAE without the diversity loss. Prints a markdown table and writes JSON.",
-    )
-    ev.add_argument("--data", required=True, help="dataset directory")
-    ev.add_argument("--ckpt", help="TAE checkpoint (default: the bundled one)")
-    ev.add_argument("--vanilla", help="vanilla AAE checkpoint (train-generator --variant vanilla)")
-    ev.add_argument("--no-diversity", help="TAE checkpoint trained with --diversity-epochs 0")
-    ev.add_argument("--split", default="test", choices=["train", "val", "test"], help="split (default test)")
-    ev.add_argument("--ngsim-pairs", help="folder of NGSIM car-following pairs (with test/) for the real-data check")
-    ev.add_argument("--max-windows", type=int, default=None, help="evaluate only the first N windows")
-    ev.add_argument("--seed", type=int, default=0)
-    ev.add_argument(
-        "--dpgmm-repeats",
-        type=int,
-        default=1,
-        help="also fit each model's DPGMM with this many seeds (seed, seed + 1, ...) to show the spread (default 1)",
-    )
-    ev.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1), help="torch CPU threads")
-    ev.add_argument("--json", help="write the results here")
-    ev.set_defaults(func=_cmd_eval_generator)
-
-    ea = sub.add_parser(
-        "eval-agent",
-        help="evaluate an ego policy over fixed seeds (collision, at-fault and risky rates with 95%% intervals)",
-        description="Run an ego policy for N episodes on seeds S ... S+N-1 (the same seeds for every policy "
+def add_eval_agent_arguments(parser: argparse.ArgumentParser) -> None:
+    """Describe ``tae-stress eval-agent`` in ``parser`` and add its options (it sets ``func``)."""
+    parser.description = (
+        "Run an ego policy for N episodes on seeds S ... S+N-1 (the same seeds for every policy "
         "compared) and report the collision, at-fault and risky (min distance < 0.5 m) rates with Wilson 95% "
         "intervals, and mean speed and distance travelled with t intervals. Prints a markdown row, writes JSON "
-        "with every episode.",
+        "with every episode."
     )
-    ea.add_argument("--policy", required=True, help="idm, keep-lane, behavior-aware, or the path of an SB3 .zip")
-    ea.add_argument("--env", default="TAE-Stress-v0", help="TAE-Stress-v0, TAE-Stress-Merge-v0 or a highway-env id")
-    ea.add_argument(
+    parser.add_argument("--policy", required=True, help="idm, keep-lane, behavior-aware, or the path of an SB3 .zip")
+    parser.add_argument("--env", default="TAE-Stress-v0", help="TAE-Stress-v0, TAE-Stress-Merge-v0 or a highway-env id")
+    parser.add_argument(
         "--behavior", choices=["sample", "encode", "sweep"], default=None, help="behavior program (TAE-Stress envs)"
     )
-    ea.add_argument("--offset", type=float, default=None, help="sweep: aggressiveness offset in prior sigma")
-    ea.add_argument("--intention", choices=["keep", "left", "right"], default=None, help="sweep: forced intention")
-    ea.add_argument("--episodes", type=int, default=100, help="episodes (default 100)")
-    ea.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
-    ea.add_argument("--env-config", default=None, help="extra env config as JSON, e.g. '{\"idm_share\": 1.0}'")
-    ea.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
-    ea.add_argument("--json", help="write the results here")
-    ea.add_argument("--quiet", action="store_true", help="no progress bar")
-    ea.set_defaults(func=_cmd_eval_agent)
+    parser.add_argument("--offset", type=float, default=None, help="sweep: aggressiveness offset in prior sigma")
+    parser.add_argument("--intention", choices=list(INTENTIONS), default=None, help="sweep: forced intention")
+    parser.add_argument("--episodes", type=int, default=100, help="episodes (default 100)")
+    parser.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+    parser.add_argument("--env-config", default=None, help="extra env config as JSON, e.g. '{\"idm_share\": 1.0}'")
+    parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    parser.add_argument("--json", help="write the results here")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.set_defaults(func=_cmd_eval_agent)
 
-    from agents.training import add_parser as add_train_agent
 
-    add_train_agent(sub)
-
-    from agents.adversary import add_parser as add_train_adversary
-
-    add_train_adversary(sub)
-
-    demo = sub.add_parser(
-        "demo",
-        help="run one episode of a TAE-Stress env and print its metrics (optionally write a video)",
-        description="Run ONE episode of TAE-Stress-v0 (or TAE-Stress-Merge-v0) with a chosen behavior program for "
+def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
+    """Describe ``tae-stress demo`` in ``parser`` and add its options (it sets ``func``)."""
+    parser.description = (
+        "Run ONE episode of TAE-Stress-v0 (or TAE-Stress-Merge-v0) with a chosen behavior program for "
         "the background vehicles and a simple ego, then print the final step's episode metrics as a markdown table "
         "and a summary of the behaviors (vehicles per controller and intention, aggressiveness range). With "
-        "--video, frames are rendered every step and written as a GIF (Pillow) or MP4 (imageio).",
+        "--video, frames are rendered every step and written as a GIF (Pillow) or MP4 (imageio)."
     )
-    demo.add_argument("--env", default="TAE-Stress-v0", help="env id: TAE-Stress-v0 or TAE-Stress-Merge-v0")
-    demo.add_argument(
+    parser.add_argument("--env", default="TAE-Stress-v0", help="env id: TAE-Stress-v0 or TAE-Stress-Merge-v0")
+    parser.add_argument(
         "--behavior",
         choices=["sample", "encode", "sweep", "fixed"],
         default="sample",
@@ -505,101 +187,184 @@ def build_parser() -> argparse.ArgumentParser:
         "--offset and an optional --intention) or fixed (explicit per-vehicle values from --values JSON) "
         "(default sample)",
     )
-    demo.add_argument(
+    parser.add_argument(
         "--offset", type=float, default=None, help="sweep only: aggressiveness offset in prior sigma (+ = bolder)"
     )
-    demo.add_argument(
-        "--intention", choices=["keep", "left", "right"], default=None, help="sweep only: force this intention"
-    )
-    demo.add_argument(
+    parser.add_argument("--intention", choices=list(INTENTIONS), default=None, help="sweep only: force this intention")
+    parser.add_argument(
         "--values",
         default=None,
         help="fixed only: JSON list (or a .json file) of per-vehicle dicts, nearest to the ego first, e.g. "
         '\'[{"aggressiveness": 2, "intention": "left"}]\' or \'[{"headway_s": 0.8, "intention": "keep"}]\'',
     )
-    demo.add_argument(
+    parser.add_argument(
         "--affected", default="all", help="'all' or K: the program applies to the K TAE vehicles nearest the ego"
     )
-    demo.add_argument("--vehicles", type=int, default=None, help="background vehicles (default: the env's, 50 / 10)")
-    demo.add_argument("--duration", type=float, default=None, help="episode length in s (default: the env's, 40 / 20)")
-    demo.add_argument("--seed", type=int, default=0, help="seed of the episode and the random ego (default 0)")
-    demo.add_argument(
+    parser.add_argument("--vehicles", type=int, default=None, help="background vehicles (default: the env's, 50 / 10)")
+    parser.add_argument(
+        "--duration", type=float, default=None, help="episode length in s (default: the env's, 40 / 20)"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the episode and the random ego (default 0)")
+    parser.add_argument(
         "--ego",
         choices=["idm", "keep", "random"],
         default="idm",
         help="idm: highway-env's IDM vehicle drives the ego; keep: IDLE meta action every step; random: seeded "
         "random meta actions (default idm)",
     )
-    demo.add_argument("--show-plans", action="store_true", help="draw the TAE plans in the video frames")
-    demo.add_argument("--video", default=None, help="write the episode as out.gif (Pillow) or out.mp4 (imageio)")
-    demo.add_argument(
+    parser.add_argument("--show-plans", action="store_true", help="draw the TAE plans in the video frames")
+    parser.add_argument("--video", default=None, help="write the episode as out.gif (Pillow) or out.mp4 (imageio)")
+    parser.add_argument(
         "--fps", type=float, default=None, help="video frames per second (default: the policy frequency, real time)"
     )
-    demo.set_defaults(func=_cmd_demo)
+    parser.set_defaults(func=_cmd_demo)
 
-    from benchmarks.sweep import __doc__ as sweep_doc
-    from benchmarks.sweep import add_arguments as add_sweep_arguments
 
-    sw = sub.add_parser(
-        "sweep",
-        help="the aggressiveness-sweep benchmark: an ego's collision and risky rates from -3 to +1.5 sigma",
-        description=" ".join(p.replace("``", "").replace("\n", " ") for p in sweep_doc.split("\n\n")[:4]),
-    )
-    add_sweep_arguments(sw)
-    sw.set_defaults(func=_cmd_sweep)
+def add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
+    """Describe ``tae-stress sweep`` in ``parser`` (from :mod:`benchmarks.sweep`) and add its options."""
+    from benchmarks.sweep import add_arguments
 
-    bench = sub.add_parser(
-        "bench",
-        help="benchmarks of the envs",
-        description="Benchmarks of the TAE-Stress envs (results as JSON with the command and the machine).",
-    )
-    bsub = bench.add_subparsers(dest="bench_command", metavar="BENCH_COMMAND", required=True)
-    from benchmarks.throughput import __doc__ as throughput_doc
-    from benchmarks.throughput import add_arguments as add_throughput_arguments
+    parser.description = _doc_description("benchmarks.sweep", 4)
+    add_arguments(parser)
+    parser.set_defaults(func=_cmd_sweep)
 
-    tp = bsub.add_parser(
+
+def _bench_builder(module_name: str, paragraphs: int, run: Callable[[argparse.Namespace], int]) -> Builder:
+    """The builder of a ``bench`` subcommand run by ``benchmarks.<module_name>``: its description is the module
+    docstring's first ``paragraphs`` paragraphs, its options the module's ``add_arguments``."""
+
+    def build(parser: argparse.ArgumentParser) -> None:
+        module = importlib.import_module(module_name)
+        parser.description = _doc_description(module_name, paragraphs)
+        module.add_arguments(parser)
+        parser.set_defaults(func=run, benchmark=module)
+
+    return build
+
+
+#: ``bench`` subcommands: name, one-line help, builder.
+BENCH_COMMANDS: tuple[tuple[str, str, Builder], ...] = (
+    (
         "throughput",
-        help="env steps/s of TAE-Stress-v0 against highway-v0 and highway-fast-v0",
-        description=throughput_doc.replace("``", "").split("\n\n")[0].replace("\n", " ")
-        + " "
-        + throughput_doc.replace("``", "").split("\n\n")[1].replace("\n", " "),
+        "env steps/s of TAE-Stress-v0 against highway-v0 and highway-fast-v0",
+        _bench_builder("benchmarks.throughput", 2, _cmd_bench_throughput),
+    ),
+    (
+        "importance",
+        "importance-sampled naturalistic collision rate against naive Monte Carlo",
+        _bench_builder("benchmarks.importance", 3, _cmd_benchmark),
+    ),
+    (
+        "diversity",
+        "closed-loop generation diversity: DPGMM clusters of realized 3 s trajectories, TAE against IDM traffic",
+        _bench_builder("benchmarks.diversity", 2, _cmd_benchmark),
+    ),
+)
+
+
+def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
+    """Describe ``tae-stress bench`` in ``parser`` and add its (lazy) subcommands."""
+    parser.description = "Benchmarks of the TAE-Stress envs (results as JSON with the command and the machine)."
+    bsub = parser.add_subparsers(dest="bench_command", metavar="BENCH_COMMAND", required=True)
+    for name, help_text, build in BENCH_COMMANDS:
+        bsub.add_parser(name, help=help_text, build=build)
+
+
+#: Top-level subcommands: name, one-line help (``tae-stress --help``), builder of the subcommand's parser.
+COMMANDS: tuple[tuple[str, str, Builder], ...] = (
+    ("data", "make, import and inspect TAE training datasets", "tae_env.dataset_commands:add_data_arguments"),
+    (
+        "train-generator",
+        "train TAE on a dataset (Algorithm 1 of the paper)",
+        "tae_env.generator_commands:add_train_generator_arguments",
+    ),
+    (
+        "eval-generator",
+        "evaluate a TAE checkpoint against baselines on a dataset's test split",
+        "tae_env.generator_commands:add_eval_generator_arguments",
+    ),
+    (
+        "eval-agent",
+        "evaluate an ego policy over fixed seeds (collision, at-fault and risky rates with 95%% intervals)",
+        add_eval_agent_arguments,
+    ),
+    (
+        "train-agent",
+        "train an ego policy (PPO or DQN, stable-baselines3) in a TAE-Stress or highway-env env",
+        "agents.training:add_arguments",
+    ),
+    (
+        "train-adversary",
+        "train adversarial TAE behaviors (parameter-shared PPO) against a fixed ego policy",
+        "agents.adversary:add_arguments",
+    ),
+    (
+        "demo",
+        "run one episode of a TAE-Stress env and print its metrics (optionally write a video)",
+        add_demo_arguments,
+    ),
+    (
+        "sweep",
+        "the aggressiveness-sweep benchmark: an ego's collision and risky rates from -3 to +1.5 sigma",
+        add_sweep_arguments,
+    ),
+    ("bench", "benchmarks of the envs", add_bench_arguments),
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``tae-stress``; each subcommand's parser is a :class:`LazyParser`, built when used."""
+    parser = argparse.ArgumentParser(
+        prog="tae-stress",
+        description="Stress-test driving planners and RL ego policies in highway-env traffic driven by TAE. "
+        "In Python: `import tae_env; gym.make('TAE-Stress-v0')`. Try one episode with `tae-stress demo`. "
+        "Datasets for TAE: `tae-stress data synth` (synthetic highway-env population calibrated on NGSIM) and "
+        "`tae-stress data import` (NGSIM, highD, car-following pairs).",
     )
-    add_throughput_arguments(tp)
-    tp.set_defaults(func=_cmd_bench_throughput)
-
-    import benchmarks.diversity
-    import benchmarks.importance
-
-    for name, module, help_text, paragraphs in (
-        (
-            "importance",
-            benchmarks.importance,
-            "importance-sampled naturalistic collision rate against naive Monte Carlo",
-            3,
-        ),
-        (
-            "diversity",
-            benchmarks.diversity,
-            "closed-loop generation diversity: DPGMM clusters of realized 3 s trajectories, TAE against IDM traffic",
-            2,
-        ),
-    ):
-        doc = module.__doc__.split("\n\n")[:paragraphs]
-        bp = bsub.add_parser(
-            name, help=help_text, description=" ".join(p.replace("``", "").replace("\n", " ") for p in doc)
-        )
-        module.add_arguments(bp)
-        bp.set_defaults(func=_cmd_benchmark, benchmark=module)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=LazyParser)
+    for name, help_text, build in COMMANDS:
+        sub.add_parser(name, help=help_text, build=build)
     return parser
 
 
+def all_parsers() -> dict[str, argparse.ArgumentParser]:
+    """Every parser of ``tae-stress``, built (this imports every subcommand's module), by command line:
+    ``{"tae-stress": ..., "tae-stress data synth": ..., ...}``."""
+    found: dict[str, argparse.ArgumentParser] = {}
+
+    def walk(parser: argparse.ArgumentParser, name: str) -> None:
+        if isinstance(parser, LazyParser):
+            parser.ensure_built()
+        found[name] = parser
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for sub_name, sub in action.choices.items():
+                    walk(sub, f"{name} {sub_name}")
+
+    walk(build_parser(), "tae-stress")
+    return found
+
+
+#: Subcommands whose modules still report bad input as a plain ``ValueError``: there every ``ValueError`` exits 2
+#: without a traceback, as before :class:`~generators.errors.BadInput`, until those modules raise it.
+PLAIN_VALUE_ERROR_COMMANDS = frozenset({"data import", "demo", "sweep", "bench", "train-agent", "train-adversary"})
+
+
+def command_path(args: argparse.Namespace) -> str:
+    """The subcommand ``args`` were parsed for, e.g. ``"data synth"`` or ``"sweep"``."""
+    nested = getattr(args, f"{args.command.replace('-', '_')}_command", None)
+    return f"{args.command} {nested}" if nested else args.command
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``tae-stress`` console script."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """Entry point of the ``tae-stress`` console script: 2 for bad input (message only), 130 when interrupted; any
+    other exception propagates with its traceback."""
+    args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except ValueError as exc:
+        if not isinstance(exc, BadInput) and not {args.command, command_path(args)} & PLAIN_VALUE_ERROR_COMMANDS:
+            raise
         print(f"tae-stress: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

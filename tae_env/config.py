@@ -2,7 +2,7 @@
 
 The config is a mapping like highway-env's (``gym.make(id, config={...})``): highway-env's keys where they apply plus
 this project's own. Unlike highway-env, it is closed: an unknown key, a wrong type or an out-of-range value raises
-``ValueError`` naming the key, the value and what is allowed.
+:class:`generators.errors.BadInput` (a ``ValueError``) naming the key, the value and what is allowed.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from generators.errors import BadInput
 from generators.labels import INTENTIONS
 
 #: Programs that set the behavior latents of the background vehicles each episode.
@@ -102,27 +103,27 @@ def default_config(scenario: str) -> dict[str, Any]:
 
 def json_dict_arg(text: str | None, flag: str = "--env-config", files: bool = False) -> dict[str, Any]:
     """The JSON object of a command-line option (None = ``{}``); with ``files``, text that does not start with
-    ``{`` is the path of a .json file. Bad input raises ``ValueError`` naming ``flag``."""
+    ``{`` is the path of a .json file. Bad input raises :class:`generators.errors.BadInput` naming ``flag``."""
     if text is None or text == "":
         return {}
     source = text
     if files and not text.lstrip().startswith("{"):
         path = Path(text)
         if not path.is_file():
-            raise ValueError(f"{flag} {text!r} is neither a JSON dict nor a .json file")
+            raise BadInput(f"{flag} {text!r} is neither a JSON dict nor a .json file")
         source = path.read_text()
     try:
         value = json.loads(source)
     except json.JSONDecodeError as exc:
         example = " e.g. '{\"vehicles_count\": 20}'" if flag == "--env-config" else ""
-        raise ValueError(f"{flag} is not valid JSON ({exc});{example}") from exc
+        raise BadInput(f"{flag} is not valid JSON ({exc});{example}") from exc
     if not isinstance(value, dict):
-        raise ValueError(f"{flag} must be a JSON dict, got {type(value).__name__}")
+        raise BadInput(f"{flag} must be a JSON dict, got {type(value).__name__}")
     return value
 
 
-def _fail(key: str, value: Any, allowed: str) -> ValueError:
-    return ValueError(f"config[{key!r}] = {value!r} is not allowed; expected {allowed}")
+def _fail(key: str, value: Any, allowed: str) -> BadInput:
+    return BadInput(f"config[{key!r}] = {value!r} is not allowed; expected {allowed}")
 
 
 def _number(key: str, value: Any, lo: float, hi: float, *, integer: bool = False, lo_open: bool = False) -> float:
@@ -143,7 +144,7 @@ def validate_behavior(spec: Any, vehicles_count: int, key: str = "behavior") -> 
         raise _fail(key, spec, f"a program name {BEHAVIOR_PROGRAMS} or a dict with keys {sorted(DEFAULT_BEHAVIOR)}")
     unknown = sorted(set(spec) - set(DEFAULT_BEHAVIOR))
     if unknown:
-        raise ValueError(f"unknown {key} keys {unknown}; allowed: {sorted(DEFAULT_BEHAVIOR)}")
+        raise BadInput(f"unknown {key} keys {unknown}; allowed: {sorted(DEFAULT_BEHAVIOR)}")
     out = {**DEFAULT_BEHAVIOR, **spec}
     if out["program"] not in BEHAVIOR_PROGRAMS:
         raise _fail(f"{key}.program", out["program"], f"one of {BEHAVIOR_PROGRAMS}")
@@ -200,7 +201,7 @@ def validate_config(config: Mapping[str, Any] | None, scenario: str) -> dict[str
     config = dict(config or {})
     unknown = sorted(set(config) - set(defaults))
     if unknown:
-        raise ValueError(f"unknown config keys {unknown} for TAE-Stress ({scenario}); allowed: {sorted(defaults)}")
+        raise BadInput(f"unknown config keys {unknown} for TAE-Stress ({scenario}); allowed: {sorted(defaults)}")
     cfg = {**defaults, **config}
     sim = _number("simulation_frequency", cfg["simulation_frequency"], 10, 100, integer=True)
     if sim % 10:

@@ -185,23 +185,14 @@ def generator_case() -> dict[str, Any]:
     }
 
 
-def _subparsers(parser: argparse.ArgumentParser, prefix: str) -> dict[str, argparse.ArgumentParser]:
-    out = {prefix: parser}
-    for action in parser._actions:
-        if isinstance(action, argparse._SubParsersAction):
-            for name, sub in action.choices.items():
-                out.update(_subparsers(sub, f"{prefix} {name}"))
-    return out
-
-
 def help_case() -> dict[str, Any]:
     """The ``--help`` text of ``tae-stress`` and of every subcommand, at 100 columns."""
-    from tae_env.cli import build_parser
+    from tae_env.cli import all_parsers
 
     old = os.environ.get("COLUMNS")
     os.environ["COLUMNS"] = "100"
     try:
-        parsers = _subparsers(build_parser(), "tae-stress")
+        parsers = all_parsers()
         return {name: p.format_help() for name, p in sorted(parsers.items())}
     finally:
         if old is None:

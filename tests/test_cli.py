@@ -118,3 +118,78 @@ def test_train_generator_records_where_the_diversity_loss_acts(tmp_path, tiny_da
     flags = ["--epochs", "1", "--diversity-epochs", "1", "--diversity-agents", "leader", "--diversity-decoder-only"]
     _, meta = _train_tiny(tmp_path, tiny_dataset, *flags)
     assert meta["train_config"]["diversity_agents"] == "leader" and meta["train_config"]["diversity_decoder_only"]
+
+
+def test_top_level_help_loads_neither_torch_nor_sb3():
+    """Building the parser and printing ``tae-stress --help`` import no subcommand's module."""
+    code = (
+        "import contextlib, io, sys\n"
+        "from tae_env.cli import build_parser, main\n"
+        "build_parser()\n"
+        "with contextlib.redirect_stdout(io.StringIO()) as out, contextlib.suppress(SystemExit):\n"
+        "    main(['--help'])\n"
+        "assert 'train-generator' in out.getvalue()\n"
+        "print(sorted(m for m in ('torch', 'stable_baselines3', 'agents.training', 'benchmarks.sweep') "
+        "if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def test_a_subcommand_parser_is_built_when_used():
+    from tae_env.cli import LazyParser, build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command").choices["eval-agent"]
+    assert isinstance(sub, LazyParser)
+    args = parser.parse_args(["eval-agent", "--policy", "idm", "--episodes", "3"])
+    assert args.policy == "idm" and args.episodes == 3 and args.func.__name__ == "_cmd_eval_agent"
+
+
+def test_train_generator_options_come_from_the_config_fields():
+    from generators.field_options import option_values
+    from generators.tae import TAEConfig
+    from generators.training import TrainConfig
+    from tae_env.cli import build_parser
+
+    args = build_parser().parse_args(["train-generator", "--data", "d", "--out", "o", "--braking-urgency", "2"])
+    assert TrainConfig(**option_values(args, TrainConfig)) == TrainConfig()
+    model = option_values(args, TAEConfig)
+    assert model == {**{k: getattr(TAEConfig(), k) for k in model}, "braking_urgency_power": 2.0}
+    assert set(model) == {
+        "variant",
+        "actor_channels",
+        "lane_dim",
+        "decoder_headway_input",
+        "desired_speed_margin",
+        "braking_relax_s",
+        "braking_urgency_power",
+    }
+
+
+def test_bad_flag_value_exits_2_and_internal_error_keeps_its_traceback(tmp_path, capsys, monkeypatch):
+    assert main(["eval-agent", "--policy", "idm", "--episodes", "0", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("tae-stress: error: ") and "episodes must be an integer >= 1" in err
+
+    import generators.dataset
+
+    def broken(root):
+        raise ValueError("an internal bug")
+
+    monkeypatch.setattr(generators.dataset, "load_manifest", broken)
+    with pytest.raises(ValueError, match="an internal bug"):
+        main(["data", "stats", str(tmp_path)])
+
+
+def test_internal_error_prints_a_traceback(tmp_path):
+    code = (
+        "import sys, generators.dataset\n"
+        "from tae_env.cli import main\n"
+        "def broken(root):\n"
+        "    raise ValueError('an internal bug')\n"
+        "generators.dataset.load_manifest = broken\n"
+        f"sys.exit(main(['data', 'stats', {str(tmp_path)!r}]))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 1 and "Traceback" in out.stderr and "an internal bug" in out.stderr

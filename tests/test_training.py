@@ -18,7 +18,7 @@ from agents.training import (
     EVAL_SEED_BASE,
     CurriculumWrapper,
     TrainAgentConfig,
-    add_parser,
+    add_arguments,
     build_eval_env,
     build_vec_env,
     curriculum_max_offset,
@@ -53,7 +53,7 @@ def _fixed_observations(n: int = 20) -> np.ndarray:
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tae-stress")
-    add_parser(parser.add_subparsers(dest="command", required=True))
+    add_arguments(parser.add_subparsers(dest="command", required=True).add_parser("train-agent"))
     return parser
 
 
