@@ -23,34 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from agents.ego_policy import (
-    FASTER,
-    IDLE,
-    LANE_LEFT,
-    LANE_RIGHT,
-    META_ACTIONS,
-    SLOWER,
-    EgoPolicy,
-    replace_ego,
-    unwrapped,
-)
+from agents.ego_policy import IDLE, EgoPolicy, replace_ego, unwrapped
 from generators.errors import BadInput
-
-__all__ = [
-    "FASTER",
-    "IDLE",
-    "LANE_LEFT",
-    "LANE_RIGHT",
-    "META_ACTIONS",
-    "POLICY_NAMES",
-    "SLOWER",
-    "EgoPolicy",
-    "IDMMobilPolicy",
-    "KeepLanePolicy",
-    "SB3Policy",
-    "make_policy",
-    "replace_ego",
-]
 
 POLICY_NAMES = ("idm", "keep-lane", "behavior-aware")
 

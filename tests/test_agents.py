@@ -10,8 +10,9 @@ from highway_env.vehicle.behavior import IDMVehicle
 
 import tae_env  # noqa: F401
 from agents.behavior_aware import BehaviorAwarePolicy, PlannedVehicle
+from agents.ego_policy import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER
 from agents.evaluation import AgentEvalConfig, evaluate, summarize, wilson
-from agents.policies import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER, make_policy
+from agents.policies import make_policy
 
 SMALL = {"vehicles_count": 8, "duration": 5.0}
 
