@@ -3,7 +3,7 @@
 Building the top-level parser imports no subcommand's module: each subcommand's arguments are added by its builder
 (``"module:function"`` or a function here) only when that subcommand is parsed or its ``--help`` is asked, so
 ``tae-stress --help`` loads neither torch nor stable-baselines3. Bad input (:class:`generators.errors.BadInput`) exits
-with status 2 and its message; any other exception shows its traceback.
+with status 2 and its message; any other exception shows its traceback (but see :data:`PLAIN_VALUE_ERROR_COMMANDS`).
 """
 
 from __future__ import annotations
@@ -42,16 +42,20 @@ class LazyParser(argparse.ArgumentParser):
         return self
 
     def parse_known_args(self, args=None, namespace=None):
-        return super(LazyParser, self.ensure_built()).parse_known_args(args, namespace)
+        self.ensure_built()
+        return super().parse_known_args(args, namespace)
 
     def format_usage(self) -> str:
-        return super(LazyParser, self.ensure_built()).format_usage()
+        self.ensure_built()
+        return super().format_usage()
 
     def format_help(self) -> str:
-        return super(LazyParser, self.ensure_built()).format_help()
+        self.ensure_built()
+        return super().format_help()
 
 
 def _command() -> str:
+    """The command line as run, for the results' ``command`` field."""
     return "tae-stress " + " ".join(sys.argv[1:])
 
 
@@ -85,7 +89,7 @@ def _cmd_eval_agent(args: argparse.Namespace) -> int:
             config=env_config,
         )
     result = evaluate(config, workers=args.workers, progress=not args.quiet)
-    result["command"] = "tae-stress " + " ".join(sys.argv[1:])
+    result["command"] = _command()
     from tae_env import ENV_IDS
 
     if args.env in ENV_IDS:
@@ -127,11 +131,10 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_throughput(args: argparse.Namespace) -> int:
-    from benchmarks.throughput import run
-
+    """Run :mod:`benchmarks.throughput` with its own argv (recorded as the command)."""
     argv = ["--seconds", f"{args.seconds:g}", "--rounds", str(args.rounds), "--counts", *map(str, args.counts)]
     argv += ["--seed", str(args.seed)] + (["--json", args.json] if args.json else [])
-    run(args, argv, command="tae-stress bench throughput " + " ".join(argv))
+    args.benchmark.run(args, argv, command="tae-stress bench throughput " + " ".join(argv))
     return 0
 
 
@@ -230,8 +233,8 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _bench_builder(module_name: str, paragraphs: int, run: Callable[[argparse.Namespace], int]) -> Builder:
-    """The builder of a ``bench`` subcommand run by ``benchmarks.<module_name>``: its description is the module
-    docstring's first ``paragraphs`` paragraphs, its options the module's ``add_arguments``."""
+    """The builder of a ``bench`` subcommand whose module is ``module_name``: its description is the module
+    docstring's first ``paragraphs`` paragraphs, its options the module's ``add_arguments``, ``run`` its handler."""
 
     def build(parser: argparse.ArgumentParser) -> None:
         module = importlib.import_module(module_name)
