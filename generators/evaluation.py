@@ -26,6 +26,7 @@ from scipy import stats
 from sklearn.decomposition import PCA
 from sklearn.mixture import BayesianGaussianMixture
 
+from generators.errors import BadInput
 from generators.labels import INTENTIONS
 from generators.tae import TAE
 from generators.training import (
@@ -206,7 +207,7 @@ def evaluate(
     With ``dpgmm_repeats`` > 1, each model's generated trajectories are also clustered with DPGMM seeds ``seed`` ...
     ``seed + dpgmm_repeats - 1`` (``dpgmm_clusters_per_seed``; ``dpgmm_clusters`` is the first)."""
     if dpgmm_repeats < 1:
-        raise ValueError(f"dpgmm_repeats must be >= 1, got {dpgmm_repeats}")
+        raise BadInput(f"dpgmm_repeats must be >= 1, got {dpgmm_repeats}; pass --dpgmm-repeats 1 or more")
     if max_windows:
         arrays = {k: v[:max_windows] for k, v in arrays.items()}
     data = _to_tensors(arrays)

@@ -348,9 +348,12 @@ def all_parsers() -> dict[str, argparse.ArgumentParser]:
     return found
 
 
-#: Subcommands whose modules still report bad input as a plain ``ValueError``: there every ``ValueError`` exits 2
+#: Subcommands that reach modules still reporting bad input as a plain ``ValueError`` (generators.real_data,
+#: tae_env.demo, agents.evaluation, agents.training, agents.adversary, benchmarks): there every ``ValueError`` exits 2
 #: without a traceback, as before :class:`~generators.errors.BadInput`, until those modules raise it.
-PLAIN_VALUE_ERROR_COMMANDS = frozenset({"data import", "demo", "sweep", "bench", "train-agent", "train-adversary"})
+PLAIN_VALUE_ERROR_COMMANDS = frozenset(
+    {"data import", "eval-generator", "eval-agent", "demo", "sweep", "bench", "train-agent", "train-adversary"}
+)
 
 
 def command_path(args: argparse.Namespace) -> str:

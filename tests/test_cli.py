@@ -168,9 +168,10 @@ def test_train_generator_options_come_from_the_config_fields():
 
 
 def test_bad_flag_value_exits_2_and_internal_error_keeps_its_traceback(tmp_path, capsys, monkeypatch):
-    assert main(["eval-agent", "--policy", "idm", "--episodes", "0", "--quiet"]) == 2
+    assert main(["data", "synth", "--out", str(tmp_path / "d"), "--duration", "1", "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("tae-stress: error: ") and "episodes must be an integer >= 1" in err
+    assert err.startswith("tae-stress: error: ") and "duration_s must be within [5, 3600] s, got 1.0" in err
+    assert not (tmp_path / "d").exists()
 
     import generators.dataset
 
