@@ -21,6 +21,14 @@ from tae_env.config import json_dict_arg
 Builder = Callable[[argparse.ArgumentParser], object] | str
 
 
+def resolve(target: Callable | str) -> Callable:
+    """``target`` itself, or the function that ``"module:function"`` names (importing the module now)."""
+    if isinstance(target, str):
+        module, _, function = target.partition(":")
+        return getattr(importlib.import_module(module), function)
+    return target
+
+
 class LazyParser(argparse.ArgumentParser):
     """An argument parser whose arguments ``build(parser)`` adds on first use (parsing, usage or help).
 
@@ -34,11 +42,8 @@ class LazyParser(argparse.ArgumentParser):
     def ensure_built(self) -> LazyParser:
         """Add the arguments now if they are not there yet; returns the parser."""
         build, self._build = self._build, None
-        if isinstance(build, str):
-            module, _, function = build.partition(":")
-            build = getattr(importlib.import_module(module), function)
         if build is not None:
-            build(self)
+            resolve(build)(self)
         return self
 
     def parse_known_args(self, args=None, namespace=None):
@@ -98,7 +103,7 @@ def _cmd_eval_agent(args: argparse.Namespace) -> int:
         result["checkpoint"] = checkpoint_identity((env_config or {}).get("checkpoint"))
     print(markdown(result))
     if args.json:
-        from generators.evaluation import json_safe
+        from generators.atomic_io import json_safe
 
         atomic_write_json(Path(args.json), json_safe(result))  # a t interval of one episode is NaN -> null
         print(f"wrote {args.json}")
@@ -245,6 +250,17 @@ def _bench_builder(module_name: str, paragraphs: int, run: Callable[[argparse.Na
     return build
 
 
+def _options_and_runner(options: str, runner: str) -> Builder:
+    """The builder of a subcommand whose options ``options`` adds and which ``runner`` runs (both
+    ``"module:function"``; the runner's module is imported only when the subcommand runs)."""
+
+    def build(parser: argparse.ArgumentParser) -> None:
+        resolve(options)(parser)
+        parser.set_defaults(func=lambda args: resolve(runner)(args))
+
+    return build
+
+
 #: ``bench`` subcommands: name, one-line help, builder.
 BENCH_COMMANDS: tuple[tuple[str, str, Builder], ...] = (
     (
@@ -294,12 +310,12 @@ COMMANDS: tuple[tuple[str, str, Builder], ...] = (
     (
         "train-agent",
         "train an ego policy (PPO or DQN, stable-baselines3) in a TAE-Stress or highway-env env",
-        "agents.training:add_arguments",
+        _options_and_runner("agents.training_config:add_arguments", "agents.training:run_from_args"),
     ),
     (
         "train-adversary",
         "train adversarial TAE behaviors (parameter-shared PPO) against a fixed ego policy",
-        "agents.adversary:add_arguments",
+        _options_and_runner("agents.adversary_config:add_arguments", "agents.adversary:run_from_args"),
     ),
     (
         "demo",
