@@ -36,7 +36,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv
 
-from agents.adversary_config import AdversaryTrainConfig, add_parser, config_from_args
+from agents.adversary_config import AdversaryTrainConfig, add_arguments, config_from_args
 from agents.package_versions import TRAINING_DISTRIBUTIONS, installed_versions
 from generators.atomic_io import atomic_path, atomic_write_json
 
@@ -45,7 +45,7 @@ COUNTED = ("ego_collision", "ego_at_fault", "near_miss", "adversary_at_fault", "
 CONFIG_NAME = "adversary_config.json"
 MODEL_NAME = "model.zip"
 
-__all__ = ["AdversaryController", "AdversaryTrainConfig", "ParallelVecEnv", "add_parser", "load_adversary",
+__all__ = ["AdversaryController", "AdversaryTrainConfig", "ParallelVecEnv", "add_arguments", "load_adversary",
            "run_from_args", "train_adversary"]  # fmt: skip
 
 #: PPO hyperparameters: rollouts of ``n_steps`` per agent slot, minibatches of 64, 10 epochs, learning rate 3e-4,
@@ -206,7 +206,7 @@ class ParallelVecEnv(VecEnv):
 # --- training ---------------------------------------------------------------------------------------------------------
 def make_env_fn(config: AdversaryTrainConfig) -> Callable[[], Any]:
     """Constructor of one adversary env of a run."""
-    from tae_env.multi_agent import parallel_env
+    from agents.adversary_env import parallel_env
 
     def make() -> Any:
         return parallel_env(

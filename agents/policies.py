@@ -23,39 +23,10 @@ from typing import Any
 
 import numpy as np
 
-#: DiscreteMetaAction indices of highway-env.
-LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = 0, 1, 2, 3, 4
-META_ACTIONS = (LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER)
+from agents.ego_policy import IDLE, EgoPolicy, replace_ego, unwrapped
+from generators.errors import BadInput
+
 POLICY_NAMES = ("idm", "keep-lane", "behavior-aware")
-
-
-class EgoPolicy:
-    """An ego driver: ``reset(env)`` after every ``env.reset``, then ``act(obs, env)`` each step."""
-
-    name = "policy"
-
-    def reset(self, env) -> None:
-        """Prepare for a new episode of ``env`` (already reset)."""
-
-    def act(self, obs: np.ndarray, env) -> Any:
-        """The action for this step."""
-        raise NotImplementedError
-
-
-def _unwrapped(env):
-    return getattr(env, "unwrapped", env)
-
-
-def replace_ego(base, vehicle) -> None:
-    """Put ``vehicle`` in the place of ``base``'s ego (road, controlled vehicles, action and observation types)."""
-    ego = base.vehicle
-    road = base.road
-    road.vehicles[road.vehicles.index(ego)] = vehicle
-    base.controlled_vehicles[base.controlled_vehicles.index(ego)] = vehicle
-    for owner in (getattr(base, "action_type", None), getattr(base, "observation_type", None)):
-        for attr in ("controlled_vehicle", "observer_vehicle"):
-            if owner is not None and getattr(owner, attr, None) is ego:
-                setattr(owner, attr, vehicle)
 
 
 class IDMMobilPolicy(EgoPolicy):
@@ -67,7 +38,7 @@ class IDMMobilPolicy(EgoPolicy):
         from highway_env.vehicle.behavior import IDMVehicle
         from highway_env.vehicle.graphics import VehicleGraphics
 
-        base = _unwrapped(env)
+        base = unwrapped(env)
         ego = base.vehicle
         if isinstance(ego, IDMVehicle):
             return
@@ -90,7 +61,7 @@ class KeepLanePolicy(EgoPolicy):
 
 def _idle_like(env) -> Any:
     """IDLE for discrete meta actions, zero acceleration and steering for continuous ones."""
-    space = _unwrapped(env).action_space
+    space = unwrapped(env).action_space
     if hasattr(space, "n"):
         return IDLE
     return np.zeros(space.shape, dtype=space.dtype)
@@ -102,7 +73,7 @@ class SB3Policy(EgoPolicy):
     def __init__(self, path: str | Path) -> None:
         path = Path(path)
         if not path.is_file():
-            raise ValueError(f"no SB3 model at {path}; pass a .zip written by `tae-stress train-agent`")
+            raise BadInput(f"no SB3 model at {path}; pass a .zip written by `tae-stress train-agent`")
         from stable_baselines3 import DQN, PPO
 
         errors = []
@@ -113,7 +84,7 @@ class SB3Policy(EgoPolicy):
             except Exception as exc:  # noqa: BLE001 - try the next algorithm, report all at the end
                 errors.append(f"{cls.__name__}: {exc}")
         else:
-            raise ValueError(f"{path} is not a PPO or DQN model ({'; '.join(errors)})")
+            raise BadInput(f"{path} is not a PPO or DQN model ({'; '.join(errors)})")
         self.name = f"sb3:{path.name}"
 
     def act(self, obs: np.ndarray, env) -> Any:
@@ -133,4 +104,4 @@ def make_policy(name_or_path: str) -> EgoPolicy:
         return BehaviorAwarePolicy()
     if name_or_path.endswith(".zip") or Path(name_or_path).is_file():
         return SB3Policy(name_or_path)
-    raise ValueError(f"unknown policy {name_or_path!r}; use one of {POLICY_NAMES} or the path of an SB3 .zip model")
+    raise BadInput(f"unknown policy {name_or_path!r}; use one of {POLICY_NAMES} or the path of an SB3 .zip model")

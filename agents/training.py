@@ -1,7 +1,7 @@
 """Stable-Baselines3 training of ego policies (PPO, DQN) in TAE-Stress envs and plain highway-env envs.
 
 Library entry point :func:`train` (configured by :class:`~agents.training_config.TrainAgentConfig`), command-line
-hook :func:`~agents.training_config.add_parser` (the ``train-agent`` subcommand, handled by :func:`run_from_args`;
+hook :func:`~agents.training_config.add_arguments` (the ``train-agent`` subcommand, handled by :func:`run_from_args`;
 both also importable from here) and :func:`load_policy` for saved models. The run's envs are built in
 :mod:`agents.training_envs`, its callbacks in :mod:`agents.training_callbacks`.
 
@@ -52,13 +52,13 @@ from agents.training_config import (
     HYPERPARAMETERS,
     RUN_FIELDS,
     TrainAgentConfig,
-    add_parser,
+    add_arguments,
     config_from_args,
 )
 from agents.training_envs import build_eval_env, build_vec_env, eval_seeds
 from generators.atomic_io import atomic_write_json
 
-__all__ = ["ALGO_CLASSES", "TrainAgentConfig", "add_parser", "load_policy", "run_from_args", "train"]
+__all__ = ["ALGO_CLASSES", "TrainAgentConfig", "add_arguments", "load_policy", "run_from_args", "train"]
 
 CHECKPOINT_PREFIX = "rl_model"
 _CHECKPOINT_RE = re.compile(rf"^{CHECKPOINT_PREFIX}_(\d+)_steps\.zip$")

@@ -1,5 +1,5 @@
 """The ``train-agent`` run: its settings (:class:`TrainAgentConfig`, checked on construction), the algorithms'
-hyperparameters and the command-line options (:func:`add_parser`), without importing stable-baselines3.
+hyperparameters and the command-line options (:func:`add_arguments`), without importing stable-baselines3.
 
 Training itself is :mod:`agents.training`.
 """
@@ -274,16 +274,15 @@ def _scenario(env_id: str) -> str:
 
 
 # --- command line ---------------------------------------------------------------------------------------------------
-def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add the ``train-agent`` subcommand to ``subparsers`` (it sets ``func=run_from_args``)."""
-    p = subparsers.add_parser(
-        "train-agent",
-        help="train an ego policy (PPO or DQN, stable-baselines3) in a TAE-Stress or highway-env env",
-        description="Train an ego policy with stable-baselines3 (PPO or DQN, MlpPolicy, highway-env's "
+def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Describe the ``train-agent`` subcommand in ``p`` and add its arguments; the caller sets ``func``
+    (:func:`agents.training.run_from_args`)."""
+    p.description = (
+        "Train an ego policy with stable-baselines3 (PPO or DQN, MlpPolicy, highway-env's "
         "hyperparameters) on the Kinematics observation. Writes OUT/model.zip (final), OUT/best_model.zip and "
         "OUT/evaluations.npz (evaluations on held-out episodes seeded 10000, 10001, ...), OUT/checkpoints/, "
         "OUT/train_config.json and, if tensorboard is installed, OUT/tb. Continue an interrupted or finished "
-        "run with --resume and a larger --timesteps.",
+        "run with --resume and a larger --timesteps."
     )
     p.add_argument("--algo", choices=ALGOS, default="ppo", help="learning algorithm (default ppo)")
     p.add_argument(
@@ -371,7 +370,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         help="continue the run in --out from its newest checkpoint up to --timesteps (same settings required)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar or evaluation messages")
-    p.set_defaults(func=_run_from_args)
     return p
 
 
@@ -396,10 +394,3 @@ def config_from_args(args: argparse.Namespace) -> TrainAgentConfig:
         device=args.device,
         config=json_dict_arg(args.env_config, files=True),
     )
-
-
-def _run_from_args(args: argparse.Namespace) -> int:
-    """:func:`agents.training.run_from_args`, imported when the subcommand runs (it loads stable-baselines3)."""
-    from agents.training import run_from_args
-
-    return run_from_args(args)

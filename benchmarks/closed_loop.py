@@ -28,6 +28,7 @@ from agents.evaluation import rate_text
 from agents.rollouts import IDM_EGO, idm_ego_env, play_episode, run_tasks
 from agents.statistics import wilson_interval
 from benchmarks.report import header, publish
+from generators.labels import INTENTIONS
 from generators.model_store import checkpoint_identity
 
 OFFSETS = (-3.0, -2.0, -1.0, 0.0, 0.5, 1.0, 1.5)
@@ -233,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
             p.add_argument("--offsets", type=float, nargs="+", default=list(OFFSETS))
             p.add_argument(
                 "--intention",
-                choices=["keep", "left", "right"],
+                choices=list(INTENTIONS),
                 help="also force this intention on every TAE vehicle (commanded versus done lane changes)",
             )
     args = parser.parse_args(argv)

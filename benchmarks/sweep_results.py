@@ -15,22 +15,12 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.sweep_config import SweepConfig
+from generators import __version__
 from generators.atomic_io import atomic_write_bytes, json_safe, json_text
 
 FORMAT = "tae-stress-sweep/1"
 #: Header fields that must match for a results file to be resumed (the machine may differ).
 IDENTITY_KEYS = ("format", "config", "settings", "seeds", "package_version", "checkpoint", "policy_sha256")
-
-
-def _package_version() -> str:
-    from importlib import metadata
-
-    try:
-        return metadata.version("tae-stress")
-    except metadata.PackageNotFoundError:
-        from tae_env import __version__
-
-        return __version__
 
 
 def make_header(config: SweepConfig) -> dict[str, Any]:
@@ -46,7 +36,7 @@ def make_header(config: SweepConfig) -> dict[str, Any]:
         "config": config.to_dict(),
         "settings": [{**asdict(s), "behavior": s.behavior()} for s in config.settings()],
         "seeds": config.seeds(),
-        "package_version": _package_version(),
+        "package_version": __version__,
         "checkpoint": checkpoint,
         "policy_sha256": file_sha256(Path(config.policy)) if Path(config.policy).is_file() else None,
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},

@@ -27,6 +27,8 @@ from sklearn.decomposition import PCA
 from sklearn.mixture import BayesianGaussianMixture
 
 from generators.atomic_io import json_safe
+from generators.errors import BadInput
+from generators.labels import INTENTIONS
 from generators.tae import TAE
 from generators.training import (
     _to_tensors,
@@ -90,7 +92,7 @@ def behavior_metrics(res: dict, data: dict[str, torch.Tensor]) -> dict:
     pred = res["int_logits"].argmax(-1)
     recall = {
         name: float((pred[has & (lab == k)] == k).float().mean()) if bool((has & (lab == k)).any()) else None
-        for k, name in enumerate(("keep", "left", "right"))
+        for k, name in enumerate(INTENTIONS)
     }
     hw = data["headway_label"]
     ok = torch.isfinite(hw)
@@ -195,7 +197,7 @@ def evaluate(
     With ``dpgmm_repeats`` > 1, each model's generated trajectories are also clustered with DPGMM seeds ``seed`` ...
     ``seed + dpgmm_repeats - 1`` (``dpgmm_clusters_per_seed``; ``dpgmm_clusters`` is the first)."""
     if dpgmm_repeats < 1:
-        raise ValueError(f"dpgmm_repeats must be >= 1, got {dpgmm_repeats}")
+        raise BadInput(f"dpgmm_repeats must be >= 1, got {dpgmm_repeats}; pass --dpgmm-repeats 1 or more")
     if max_windows:
         arrays = {k: v[:max_windows] for k, v in arrays.items()}
     data = _to_tensors(arrays)

@@ -14,8 +14,8 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 import tae_env  # noqa: F401  (registers the env ids)
-from agents.training import load_policy, train
-from agents.training_config import EVAL_SEED_BASE, TrainAgentConfig, add_parser
+from agents.training import load_policy, run_from_args, train
+from agents.training_config import EVAL_SEED_BASE, TrainAgentConfig, add_arguments
 from agents.training_envs import CurriculumWrapper, build_eval_env, build_vec_env, curriculum_max_offset
 
 #: Short, cheap episodes: 5 s at 2 Hz = 10 steps, one TAE replan every 2 s.
@@ -45,7 +45,8 @@ def _fixed_observations(n: int = 20) -> np.ndarray:
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tae-stress")
-    add_parser(parser.add_subparsers(dest="command", required=True))
+    sub = parser.add_subparsers(dest="command", required=True).add_parser("train-agent")
+    add_arguments(sub).set_defaults(func=run_from_args)
     return parser
 
 
