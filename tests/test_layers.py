@@ -31,11 +31,31 @@ def package_modules() -> dict[str, Path]:
     return {module_name(p): p for layer in LAYERS for p in sorted((ROOT / layer).rglob("*.py"))}
 
 
-def imports(path: Path, module: str) -> list[tuple[str, int]]:
-    """(imported module, line) of every import in ``path`` (relative imports resolved against ``module``)."""
+def _type_checking_imports(tree: ast.Module) -> set[int]:
+    """ids of the import nodes under ``if TYPE_CHECKING:`` (read by type checkers only, never run)."""
+    found = set()
+    for node in ast.walk(tree):
+        test = getattr(node, "test", None)
+        if isinstance(node, ast.If) and (
+            (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING")
+            or (isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
+        ):
+            found |= {
+                id(n) for stmt in node.body for n in ast.walk(stmt) if isinstance(n, (ast.Import, ast.ImportFrom))
+            }
+    return found
+
+
+def imports(path: Path, module: str, runtime_only: bool = False) -> list[tuple[str, int]]:
+    """(imported module, line) of every import in ``path`` (relative imports resolved against ``module``); with
+    ``runtime_only``, without the imports under ``if TYPE_CHECKING:``."""
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
     found = []
-    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+    tree = ast.parse(path.read_text(), filename=str(path))
+    skip = _type_checking_imports(tree) if runtime_only else set()
+    for node in ast.walk(tree):
+        if id(node) in skip:
+            continue
         if isinstance(node, ast.Import):
             found += [(alias.name, node.lineno) for alias in node.names]
         elif isinstance(node, ast.ImportFrom):
@@ -63,13 +83,14 @@ def layer(module: str) -> int:
     return LAYERS.index(module.split(".")[0])
 
 
-def import_graph() -> dict[str, dict[str, int]]:
-    """Module -> {imported package module: first line} over every module of the four packages."""
+def import_graph(runtime_only: bool = False) -> dict[str, dict[str, int]]:
+    """Module -> {imported package module: first line} over every module of the four packages (``runtime_only``:
+    see :func:`imports`)."""
     modules = package_modules()
     graph: dict[str, dict[str, int]] = {}
     for module, path in modules.items():
         edges = graph.setdefault(module, {})
-        for name, line in imports(path, module):
+        for name, line in imports(path, module, runtime_only):
             target = resolve(name, modules)
             if target is not None and target != module:
                 edges.setdefault(target, line)
@@ -123,7 +144,8 @@ def find_cycle(graph: dict[str, dict[str, int]]) -> list[str] | None:
 
 @pytest.mark.parametrize("package", LAYERS)
 def test_no_import_cycle_inside_a_package(package):
-    graph = import_graph()
+    # Type-only imports (under ``if TYPE_CHECKING:``) never run, so they close no cycle; they still count as layers.
+    graph = import_graph(runtime_only=True)
     # A package's __init__ re-exporting its modules is not a cycle of the modules themselves.
     inner = {
         m: {t: line for t, line in edges.items() if t.split(".")[0] == package and t != package}
@@ -140,3 +162,14 @@ def test_no_import_cycle_inside_a_package(package):
 def test_find_cycle_reports_a_cycle():
     assert find_cycle({"a": {"b": 1}, "b": {"c": 1}, "c": {"a": 1}}) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b": 1}, "b": {}}) is None
+
+
+def test_type_checking_imports_are_left_out_of_runtime_imports(tmp_path):
+    source = tmp_path / "mod.py"
+    source.write_text(
+        "from typing import TYPE_CHECKING\nimport generators.tae\nif TYPE_CHECKING:\n    from agents import policies\n"
+    )
+    everything = {name for name, _ in imports(source, "generators.mod")}
+    runtime = {name for name, _ in imports(source, "generators.mod", runtime_only=True)}
+    assert "agents.policies" in everything and "agents.policies" not in runtime
+    assert "generators.tae" in runtime
