@@ -279,7 +279,7 @@ class BehaviorAwarePolicy(EgoPolicy):
         return now, now[:, None, :] + vel[:, None, :] * t[None, :, None], sizes
 
     def _tae_predictions(self, base, steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        s = base.state
+        s = base.traffic
         rows = np.flatnonzero(s.active & (np.arange(s.n) > 0) & (np.hypot(s.x - s.x[0], s.y - s.y[0]) < 120.0))
         if not len(rows):
             return np.zeros((0, 2)), np.zeros((0, steps, 2)), np.zeros((0, 2))
@@ -290,8 +290,8 @@ class BehaviorAwarePolicy(EgoPolicy):
         if len(moving):
             states, mask = base.history.ordered()
             sz = np.stack([s.length, s.width], 1)
-            ctx = base.policy.encode(states, mask, sz, moving)
-            keep = base.policy.decode(ctx, np.full(len(moving), np.nan), np.zeros(len(moving), dtype=np.int64))
+            ctx = base.tae_policy.encode(states, mask, sz, moving)
+            keep = base.tae_policy.decode(ctx, np.full(len(moving), np.nan), np.zeros(len(moving), dtype=np.int64))
             at = np.searchsorted(rows, moving)
             trajs[0][at] = np.where(keep["finite"][:, None, None], keep["plan"][:, :steps], trajs[0][at])
             probs = ctx["window_intention_probs"]
@@ -299,8 +299,8 @@ class BehaviorAwarePolicy(EgoPolicy):
                 changing = probs[:, k] >= self.CHANGE_PROBABILITY
                 if changing.any():
                     n = int(changing.sum())
-                    sub = base.policy.select_context(ctx, changing)
-                    out = base.policy.decode(sub, np.full(n, np.nan), np.full(n, k, dtype=np.int64))
+                    sub = base.tae_policy.select_context(ctx, changing)
+                    out = base.tae_policy.decode(sub, np.full(n, np.nan), np.full(n, k, dtype=np.int64))
                     ok = out["finite"]
                     if ok.any():
                         now.append(np.stack([s.x[moving[changing]], s.y[moving[changing]]], 1)[ok])

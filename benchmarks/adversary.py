@@ -67,13 +67,13 @@ CLOSE_M = 2.0
 def scripted_actions(obs: dict, env: Any) -> dict[str, np.ndarray]:
     """The scripted cut-in attack (see the module docstring)."""
     base = env.base
-    s = base.state
+    s = base.traffic
     top = len(env.levels) - 1
     out = {}
     for agent in env.agents:
         r = env.rows[agent]
         dx, dy = s.x[r] - s.x[0], s.y[r] - s.y[0]
-        width = float(base.lanes.width[max(int(s.lane[r]), 0)])
+        width = float(base.lane_table.width[max(int(s.lane[r]), 0)])
         intention = 0
         if 0.0 < dx <= CUT_IN_AHEAD_M and 0.5 * width < abs(dy) < 1.5 * width:
             intention = 1 if dy > 0 else 2  # y grows to the right: a vehicle right of the ego moves left

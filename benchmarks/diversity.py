@@ -131,13 +131,13 @@ def run_episode(task: tuple[str, dict, dict, int, int, int]) -> dict:
     env = _env(env_id, {**config, "ego_vehicle_type": IDM_EGO, "policy_frequency": 10})
     env.reset(seed=seed, options={"behavior": behavior})
     rows = env.bg_rows
-    s = env.state
+    s = env.traffic
     pos, ok = [np.stack([s.x[rows], s.y[rows]], -1)], [s.active[rows] & ~s.crashed[rows]]
     done = False
     while not done:
         *_, terminated, truncated, info = env.step(1)
         done = terminated or truncated
-        s = env.state
+        s = env.traffic
         pos.append(np.stack([s.x[rows], s.y[rows]], -1))
         ok.append(s.active[rows] & ~s.crashed[rows])
     windows, _ = trajectory_windows(np.stack(pos, 1), np.stack(ok, 1), start=warmup, stride=stride)

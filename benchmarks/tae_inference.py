@@ -76,7 +76,7 @@ def env_scene(agents: int, seed: int = 0, steps: int = 3) -> dict:
     env.reset(seed=seed)
     for _ in range(steps):
         env.step(1)
-    s = env.state
+    s = env.traffic
     states, mask = env.history.ordered()
     rows = np.flatnonzero((s.kind == TAE_KIND) & s.active)
     return {

@@ -22,8 +22,15 @@ difference <= 2 m/s, |acceleration| <= 1.5 m/s^2, not changing lanes), as in the
 from __future__ import annotations
 
 from collections import Counter
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+from tae_env import collisions
+from tae_env.traffic import OBSTACLE, TrafficState
+
+if TYPE_CHECKING:
+    from tae_env.scene import Scene
 
 RECENT_LANE_CHANGE_S = 2.0
 LATERAL_MOTION_MPS = 0.3
@@ -130,3 +137,117 @@ class EpisodeMetrics:
             "frames": self.frames,
             "behaviors": behaviors,
         }
+
+
+# --- per-frame measurement ---------------------------------------------------------------------------------------
+class FrameKinematics:
+    """Trigonometry of one frame's state, computed once and shared by the history, collision and metric steps.
+
+    Attributes (each [N]): ``vx``, ``vy`` (m/s) and ``half_extents`` (half sizes along x and y of each outline's
+    axis-aligned bounding box, m), the same values as ``TrafficState.vx`` / ``vy`` and
+    :func:`tae_env.collisions.half_extents_from`.
+    """
+
+    def __init__(self, s: TrafficState) -> None:
+        c, sn = np.cos(s.heading), np.sin(s.heading)
+        self.vx, self.vy = s.speed * c, s.speed * sn
+        self.half_extents = collisions.half_extents_from(c, sn, s.length, s.width)
+
+
+def lateral_speed(scene: Scene, rows: np.ndarray | None = None) -> np.ndarray:
+    """Speed across the lane (m/s, + = right) of every row [N], or of ``rows`` [R]."""
+    s = scene.traffic
+    lane_heading = scene.lane_context.heading
+    if rows is None:
+        return s.speed * np.sin(s.heading - lane_heading)
+    return s.speed[rows] * np.sin(s.heading[rows] - lane_heading[rows])
+
+
+def sample_headways(scene: Scene) -> None:
+    """Record the time headways (s) of the TAE vehicles that are steady following (see the module docstring)."""
+    s = scene.traffic
+    rows = (scene.kinds.tae & s.active & ~s.crashed).nonzero()[0]
+    if not len(rows):
+        return
+    lead = scene.lane_context.lead[rows]
+    has = lead >= 0
+    rows, lead, gap = rows[has], lead[has], scene.lane_context.lead_gap[rows][has]
+    front_gap = gap + s.length[lead]  # bumper gap + leader length = front-to-front
+    v = s.speed[rows]
+    hw = front_gap / np.maximum(v, 0.5)
+    steady = (
+        (v >= 3.0)
+        & (hw < 6.0)
+        & (np.abs(v - s.speed[lead]) <= 2.0)
+        & (np.abs(s.accel[rows]) <= 1.5)
+        & (np.abs(lateral_speed(scene, rows)) < 0.3)
+    )
+    scene.metrics.add_headways(hw[steady])
+
+
+def record_collisions(scene: Scene, ego_crashed: bool, kin: FrameKinematics | None = None) -> bool:
+    """Find this frame's touching outlines, type the new collisions and mark the rows crashed.
+
+    Returns whether the ego has crashed (``ego_crashed`` before this frame, or touched now).
+    """
+    s, m = scene.traffic, scene.metrics
+    half = None if kin is None else kin.half_extents
+    i, j = collisions.colliding_pairs(s.x, s.y, s.heading, s.length, s.width, s.active, half_extents=half)
+    scene.ego_touching = bool(len(i)) and bool(((i == 0) | (j == 0)).any())
+    if not len(i):
+        return ego_crashed
+    cache: dict[str, np.ndarray] = {}
+
+    def typed(a: int, b: int) -> tuple[str, int]:
+        """Collision type and the row at fault (against an obstacle: the moving vehicle)."""
+        if OBSTACLE in (s.kind[a], s.kind[b]):
+            return "obstacle", (a if s.kind[b] == OBSTACLE else b)
+        if not cache:
+            cache["lat"] = lateral_speed(scene)
+            cache["recent"] = (scene.time_s - scene.drivers.last_lane_change) < RECENT_LANE_CHANGE_S
+        return classify_collision(a, b, s.x, s.y, cache["lat"], cache["recent"], s.width)
+
+    for a, b in zip(np.minimum(i, j).tolist(), np.maximum(i, j).tolist(), strict=True):
+        if a == 0:
+            if m.collision is None:
+                kind, fault = typed(0, b)
+                m.collision = {"partner": b, "type": kind, "at_fault": fault == 0, "time_s": scene.time_s}
+            ego_crashed = True
+            s.crashed[b] = s.kind[b] != OBSTACLE
+        elif (a, b) not in m.background_pairs:
+            m.background_pairs.add((a, b))
+            m.background_collision_types[typed(a, b)[0]] += 1
+            for r in (a, b):
+                s.crashed[r] = s.kind[r] != OBSTACLE
+    s.crashed[0] = ego_crashed
+    return ego_crashed
+
+
+def measure_ego(scene: Scene, dt: float, kin: FrameKinematics | None = None) -> None:
+    """Update the ego's nearest outline distance (m), longitudinal TTC (s), distance, speed and off-road frames
+    after a frame of ``dt`` seconds."""
+    s, m = scene.traffic, scene.metrics
+    kin = kin or FrameKinematics(s)
+    if scene.ego_touching:
+        d = 0.0
+    else:
+        d, _ = collisions.nearest_outline(
+            0,
+            s.x,
+            s.y,
+            s.heading,
+            s.length,
+            s.width,
+            s.active,
+            disjoint=True,
+            below=m.min_distance,
+            half_extents=kin.half_extents,
+        )
+    m.min_distance = min(m.min_distance, d)
+    ttc = collisions.time_to_collision(0, s.x, s.y, kin.vx, s.length, s.width, s.active)
+    m.min_ttc = min(m.min_ttc, ttc)
+    m.frames += 1
+    m.ego_distance_m += float(s.speed[0]) * dt
+    m.ego_speed_sum += float(s.speed[0])
+    if not s.on_road[0]:
+        m.ego_offroad_steps += 1

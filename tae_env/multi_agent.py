@@ -47,7 +47,7 @@ presence, x / 100, y / 20, vx / 20, vy / 5 relative to the agent (zeros where ab
 - ``-realism`` (0.01) times the realism cost: the negative log prior density of the latents in effect for the step
   (the agent's action; without one, its vehicle's latents at the step's start, a free vehicle counting as keep
   unless a change is under way), ``0.5 a^2 + 0.5 ln(2 pi)`` for the aggressiveness score (standard normal) plus
-  ``-ln p(i)`` for the intention (TAE's intention prior ``env.policy.intention_prior``, normalised), minus its
+  ``-ln p(i)`` for the intention (TAE's intention prior ``env.tae_policy.intention_prior``, normalised), minus its
   minimum (the prior mode: score 0, keep) so that the cost is 0 at the mode and leaving the episode early earns
   nothing. ``infos[agent]`` has both the full negative log density (``realism_nll``) and the shifted cost
   (``realism_cost``).
@@ -267,7 +267,7 @@ class AdversaryParallelEnv(ParallelEnv):
         env_options = {k: v for k, v in options.items() if k in ENV_RESET_OPTIONS} or None
         self._ego_obs, _ = self.base.reset(seed=seed, options=env_options)
         self.ego.reset(self.base)
-        s = self.base.state
+        s = self.base.traffic
         tae = np.flatnonzero((s.kind == TAE) & s.active)
         dist = np.hypot(s.x[tae] - s.x[0], s.y[tae] - s.y[0])
         chosen = tae[np.argsort(dist, kind="stable")][: self.k]
@@ -298,8 +298,8 @@ class AdversaryParallelEnv(ParallelEnv):
         if unknown:
             raise ValueError(f"actions for agents that are not live: {unknown}; live agents: {self.agents}")
         base = self.base
-        s = base.state
-        prior = base.policy.intention_prior
+        s = base.traffic
+        prior = base.tae_policy.intention_prior
         live = list(self.agents)
         acting = [a for a in live if actions.get(a) is not None]
         if acting:
@@ -318,7 +318,7 @@ class AdversaryParallelEnv(ParallelEnv):
             if a in acting:
                 latents[a] = self._chosen[a]
             else:  # the latents in effect: the env's (free = keep unless a change is under way)
-                latents[a] = (float(-base.u_fixed[r]), int(max(base.intention[r], 0)))
+                latents[a] = (float(-base.drivers.u_fixed[r]), int(max(base.drivers.intention[r], 0)))
         metrics = base.metrics
         had_collision = metrics.collision is not None
         was_risky = metrics.risky
@@ -434,14 +434,14 @@ class AdversaryParallelEnv(ParallelEnv):
         if not agents:
             return {}
         base = self.base
-        s = base.state
+        s = base.traffic
         rows = np.array([self.rows[a] for a in agents])
         vx, vy = s.vx, s.vy
-        width = base.lanes.width[s.lane[rows].clip(0)]
-        centre = base.lane_centre_y[rows]
-        left = base.lanes.lane_exists(s.x[rows], centre - width)
-        right = base.lanes.lane_exists(s.x[rows], centre + width)
-        intention = base.intention[rows]
+        width = base.lane_table.width[s.lane[rows].clip(0)]
+        centre = base.lane_context.centre_y[rows]
+        left = base.lane_table.lane_exists(s.x[rows], centre - width)
+        right = base.lane_table.lane_exists(s.x[rows], centre + width)
+        intention = base.drivers.intention[rows]
         onehot = np.zeros((len(rows), 3))
         has = intention >= 0
         onehot[np.flatnonzero(has), intention[has]] = 1.0
@@ -456,9 +456,9 @@ class AdversaryParallelEnv(ParallelEnv):
                 left,
                 right,
                 s.lane_offset[rows] / OFFSET_SCALE,
-                -base.u_fixed[rows] / 3.0,
+                -base.drivers.u_fixed[rows] / 3.0,
                 onehot,
-                base.lane_change_active[rows],
+                base.drivers.lane_change_active[rows],
                 np.full(len(rows), min(base.time / base.config["duration"], 1.0)),
             ]
         )
@@ -496,8 +496,8 @@ class AdversaryParallelEnv(ParallelEnv):
         self.base.close()
 
     def state(self) -> np.ndarray:
-        """Not provided: use each agent's observation or ``base.state`` (the array state of all vehicles)."""
-        raise NotImplementedError("AdversaryParallelEnv has no global state vector; see base.state")
+        """Not provided: use each agent's observation or ``base.traffic`` (the array state of all vehicles)."""
+        raise NotImplementedError("AdversaryParallelEnv has no global state vector; see base.traffic")
 
 
 def parallel_env(

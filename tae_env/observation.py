@@ -105,3 +105,22 @@ class FastKinematics:
                 lo, hi = self.range[f]
                 obs[: 1 + len(rows), k] = np.clip(-1.0 + 2.0 * (obs[: 1 + len(rows), k] - lo) / (hi - lo), -1.0, 1.0)
         return np.clip(obs, -1.0, 1.0).astype(np.float32)
+
+
+class FastObservationType:
+    """highway-env ``ObservationType`` adapter over :class:`FastKinematics` for an env with a ``traffic`` state."""
+
+    def __init__(self, env, config: Mapping[str, Any]) -> None:
+        self.env = env
+        self.builder = FastKinematics(config, env.config["lanes_count"])
+
+    def space(self) -> spaces.Box:
+        """The observation space (a bounded ``Box``)."""
+        return self.builder.space()
+
+    def observe(self) -> np.ndarray:
+        """The observation of the env's current traffic (zeros before the first reset)."""
+        state = self.env.traffic
+        if state is None:
+            return np.zeros(self.space().shape, dtype=np.float32)
+        return self.builder.observe(state)

@@ -14,6 +14,8 @@ except ImportError:  # numpy < 2
     clip = np.clip
 
 EGO, TAE, IDM = 0, 1, 2
+#: Kind of the static obstacles (rows after the vehicles).
+OBSTACLE = 3
 #: Kinematic limits of background vehicles.
 MAX_STEERING_RAD = 0.35
 MAX_ACCEL_MPS2 = 4.0
@@ -42,7 +44,7 @@ class TrafficState:
 
     Attributes:
         x, y (m), heading (rad), speed (m/s), length, width (m), accel (m/s^2), steering (rad);
-        active (on the road and simulated), crashed, kind (EGO / TAE / IDM);
+        active (on the road and simulated), crashed, kind (EGO / TAE / IDM / OBSTACLE);
         lane (lane-table number, -1 off the lanes), lane_offset (m, + = right of the centreline), on_road;
         target_speed (m/s, IDM desired speed); plan [N, 31, 2] world positions every 0.1 s from the last replan,
         plan_ok (the row follows its plan this interval; else IDM).

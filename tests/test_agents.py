@@ -36,7 +36,7 @@ def test_every_policy_drives_every_env(name, env_id):
 def test_behavior_aware_policy_avoids_a_stopped_vehicle_ahead():
     env = gym.make("TAE-Stress-v0", config={**SMALL, "lanes_count": 3, "initial_lane_id": 1})
     obs, _ = env.reset(seed=0)
-    s = env.unwrapped.state
+    s = env.unwrapped.traffic
     # a stopped vehicle 25 m ahead in the ego's lane
     s.x[1], s.y[1], s.speed[1], s.heading[1] = s.x[0] + 25.0, s.y[0], 0.0, 0.0
     env.unwrapped.history.backfill(s)
@@ -51,7 +51,7 @@ def _scene(lanes: dict[int, tuple[float, float, float]]):
     env = gym.make("TAE-Stress-v0", config={**SMALL, "lanes_count": 3, "initial_lane_id": 1})
     obs, _ = env.reset(seed=0)
     base = env.unwrapped
-    s = base.state
+    s = base.traffic
     s.speed[0] = base.vehicle.speed = 25.0
     for row in range(1, s.n):
         dx, lane, speed = lanes.get(row, (-600.0 - 10.0 * row, row % 3, 25.0))

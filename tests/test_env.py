@@ -12,6 +12,8 @@ from gymnasium.utils.env_checker import check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import tae_env
+from tae_env.lane_changes import gaps_accepted
+from tae_env.tracking import step_background, update_lanes
 from tae_env.traffic import IDM, TAE
 
 IDS = sorted(tae_env.ENV_IDS)
@@ -157,7 +159,7 @@ def test_behavior_programs_set_the_latents():
         assert b["intention"] in ("left", "keep")  # keep where no lane exists on the left
     values = [{"headway_s": 1.0, "intention": "keep"}, {"aggressiveness": -2.0, "intention": "right"}]
     _, info = env.reset(seed=1, options={"behavior": {"program": "fixed", "values": values, "affected": 3}})
-    s = env.state
+    s = env.traffic
     order = np.argsort(np.hypot(s.x[1:] - s.x[0], s.y[1:] - s.y[0]), kind="stable") + 1
     by_id = {b["id"]: b for b in info["behaviors"]}
     assert by_id[int(order[0])]["headway_s"] == pytest.approx(1.0)
@@ -171,18 +173,18 @@ def test_behavior_programs_set_the_latents():
 def test_idm_share_gives_idm_vehicles_that_change_lanes():
     env = make("TAE-Stress-v0", vehicles_count=20, idm_share=0.5)
     _, info = env.reset(seed=0)
-    kinds = env.state.kind[1:21]
+    kinds = env.traffic.kind[1:21]
     assert (kinds == IDM).any() and (kinds == TAE).any()
     assert {b["controller"] for b in info["behaviors"]} == {"tae", "idm"}
     env = make("TAE-Stress-v0", vehicles_count=30, idm_share=1.0, duration=15.0)
     env.reset(seed=1)
-    s, changes = env.state, 0
-    start = env.lane_centre_y.copy()
+    s, changes = env.traffic, 0
+    start = env.lane_context.centre_y.copy()
     done = False
     while not done:
         *_, terminated, truncated, info = env.step(1)
         done = terminated or truncated
-    changes = int((np.abs(env.lane_centre_y - start)[s.kind == IDM] > 2.0).sum())
+    changes = int((np.abs(env.lane_context.centre_y - start)[s.kind == IDM] > 2.0).sum())
     assert changes > 0  # MOBIL moved some of them
     assert info["episode_metrics"]["background_collisions"] == 0
 
@@ -205,7 +207,7 @@ def test_headway_knob_acts_in_closed_loop():
 def test_non_finite_plans_fall_back_to_idm_and_never_reach_observations(monkeypatch):
     env = make("TAE-Stress-v0")
     env.reset(seed=0)
-    original = env.policy.decode
+    original = env.tae_policy.decode
 
     def broken(*args, **kwargs):
         out = original(*args, **kwargs)
@@ -213,11 +215,11 @@ def test_non_finite_plans_fall_back_to_idm_and_never_reach_observations(monkeypa
         out["finite"] = np.isfinite(out["plan"]).all(axis=(1, 2))
         return out
 
-    monkeypatch.setattr(env.policy, "decode", broken)
+    monkeypatch.setattr(env.tae_policy, "decode", broken)
     for _ in range(3):
         obs, *_ = env.step(1)
         assert np.isfinite(obs).all()
-    assert np.isfinite(env.state.x).all() and np.isfinite(env.state.y).all()
+    assert np.isfinite(env.traffic.x).all() and np.isfinite(env.traffic.y).all()
     m = env.episode_metrics()
     assert m["fallbacks"]["non_finite_plan"] > 0
     assert m["tae_control_share"] < 1.0
@@ -226,10 +228,10 @@ def test_non_finite_plans_fall_back_to_idm_and_never_reach_observations(monkeypa
 def test_ego_collision_is_detected_typed_and_penalized():
     env = make("TAE-Stress-v0")
     env.reset(seed=0)
-    s = env.state
+    s = env.traffic
     # put a background vehicle just ahead of the ego in its lane, stopped: a rear-end collision by the ego
     s.x[1], s.y[1], s.speed[1], s.heading[1] = s.x[0] + 6.0, s.y[0], 0.0, 0.0
-    env.lane_centre_y[1] = env.lane_centre_y[0]  # placed, not a lane change
+    env.lane_context.centre_y[1] = env.lane_context.centre_y[0]  # placed, not a lane change
     _, reward, terminated, _, info = env.step(1)
     assert info["crashed"] and terminated
     m = info["episode_metrics"]
@@ -278,7 +280,7 @@ def test_every_backend_computes_the_same_plans():
     env = make("TAE-Stress-v0", vehicles_count=20)
     env.reset(seed=0)
     env.step(1)
-    s = env.state
+    s = env.traffic
     states, mask = env.history.ordered()
     rows = np.flatnonzero(s.kind == TAE)
     sizes = np.stack([s.length, s.width], 1)
@@ -340,7 +342,7 @@ def test_gap_acceptance_is_bolder_for_aggressive_drivers():
     env = make("TAE-Stress-v0", vehicles_count=3, lanes_count=2, idm_share=0.0)
     env.reset(seed=0)
     base = env.unwrapped
-    s = base.state
+    s = base.traffic
     rows = base.bg_rows[:2]
     changer, rear = int(rows[0]), int(rows[1])
     s.x[0], s.y[0] = 5.0, 0.0  # the ego, far behind in the left lane
@@ -348,15 +350,15 @@ def test_gap_acceptance_is_bolder_for_aggressive_drivers():
     s.x[rear], s.y[rear], s.speed[rear] = 400.0 - s.length[changer] - 12.0, 4.0, 26.0  # 12 m behind, 6 m/s faster
     for r in base.bg_rows[2:]:
         s.x[r] = 900.0
-    base.intention_start_y[changer], base.intention_dir_y[changer] = 0.0, 1.0
+    base.drivers.intention_start_y[changer], base.drivers.intention_dir_y[changer] = 0.0, 1.0
     cases = {}
     for name, u in (("aggressive", -3.0), ("median", 0.0)):
-        base.u_fixed[changer] = u
-        cases[name] = bool(base._gaps_accepted(np.array([changer]))[0])
+        base.drivers.u_fixed[changer] = u
+        cases[name] = bool(gaps_accepted(base.scene, np.array([changer]))[0])
     assert cases == {"aggressive": True, "median": False}
     base.config["gap_acceptance"] = {**base.config["gap_acceptance"], "imposed_decel_mps2": 0.0, "horizon_s": 3.0}
-    base.u_fixed[changer] = -3.0
-    assert not base._gaps_accepted(np.array([changer]))[0]
+    base.drivers.u_fixed[changer] = -3.0
+    assert not gaps_accepted(base.scene, np.array([changer]))[0]
 
 
 @pytest.mark.parametrize("env_id", IDS)
@@ -370,8 +372,8 @@ def test_array_road_neighbours_match_highway_env(env_id):
     checked = 0
     for seed in range(3):
         env.reset(seed=seed)
-        s, road = env.state, env.road
-        lanes = list(env.lanes.index)
+        s, road = env.traffic, env.road
+        lanes = list(env.lane_table.index)
         lane_y = np.array([road.network.get_lane(index).start[1] for index in lanes])
         for _ in range(5):
             s.y[1:] += rng.normal(0.0, 0.8, s.n - 1)
@@ -392,7 +394,7 @@ def test_emergency_braking_waits_for_the_reaction_time(reaction):
     env = make("TAE-Stress-v0", vehicles_count=3, lanes_count=2, reaction_time_s=reaction)
     env.reset(seed=0)
     base = env.unwrapped
-    s = base.state
+    s = base.traffic
     follower, leader, other = (int(r) for r in base.bg_rows[:3])
     s.x[0], s.y[0] = 5.0, 0.0
     s.x[leader], s.y[leader], s.speed[leader] = 400.0, 4.0, 10.0
@@ -405,10 +407,10 @@ def test_emergency_braking_waits_for_the_reaction_time(reaction):
     s.x[other] = 900.0
     first = None
     for frame in range(8):
-        base._update_lanes()
+        update_lanes(base.scene)
         before = base.metrics.fallbacks["emergency_braking"]
-        base._step_background(0.1)
-        base.frame += 1
+        step_background(base.scene, 0.1)
+        base.scene.frame += 1
         if first is None and base.metrics.fallbacks["emergency_braking"] > before:
             first = frame
     assert first == round(reaction / 0.1)
@@ -422,7 +424,7 @@ def test_crowded_lane_windows_fall_back_to_the_nearest_nodes(monkeypatch):
     env = make("TAE-Stress-v0", vehicles_count=20)
     env.reset(seed=1)
     env.step(1)
-    s, policy = env.state, env.policy
+    s, policy = env.traffic, env.tae_policy
     states, mask = env.history.ordered()
     rows = np.flatnonzero(s.kind == TAE)
     sizes = np.stack([s.length, s.width], 1)

@@ -38,11 +38,11 @@ def neutral(env: AdversaryParallelEnv) -> dict:
 def place(env: AdversaryParallelEnv, row: int, ref: int, dx: float) -> None:
     """Put ``row`` ``dx`` m ahead of ``ref`` in its lane with its speed and heading, driven by IDM this step."""
     base = env.base
-    s = base.state
+    s = base.traffic
     s.x[row], s.y[row] = s.x[ref] + dx, s.y[ref]
     s.heading[row], s.speed[row] = s.heading[ref], s.speed[ref]
     s.lane[row], s.lane_offset[row] = s.lane[ref], s.lane_offset[ref]
-    base.lane_centre_y[row] = base.lane_centre_y[ref]
+    base.lane_context.centre_y[row] = base.lane_context.centre_y[ref]
     s.plan_ok[row] = False
     base.history.backfill(s)
 
@@ -78,7 +78,7 @@ def test_spaces_are_the_same_objects_on_every_call():
 def test_agents_are_the_nearest_tae_vehicles_ranked_by_distance():
     env = small_env()
     env.reset(seed=3)
-    s = env.base.state
+    s = env.base.traffic
     tae = np.flatnonzero(s.kind == TAE)
     dist = np.hypot(s.x[tae] - s.x[0], s.y[tae] - s.y[0])
     expected = tae[np.argsort(dist, kind="stable")][:3]
@@ -92,23 +92,23 @@ def test_set_behavior_sets_latents_and_starts_lane_changes():
     base = env.base
     row = env.rows["adversary_0"]
     base.set_behavior([row], 2.0, KEEP)
-    assert base.u_fixed[row] == -2.0 and base.intention[row] == 0 and base.baseline[row] == 0
+    assert base.drivers.u_fixed[row] == -2.0 and base.drivers.intention[row] == 0 and base.drivers.baseline[row] == 0
     lanes_count = base.config["lanes_count"]
-    side = LEFT if base.state.lane[row] > 0 else RIGHT
+    side = LEFT if base.traffic.lane[row] > 0 else RIGHT
     infeasible_before = base.metrics.infeasible_intentions
     base.set_behavior(row, -1.0, side)
-    assert base.u_fixed[row] == 1.0 and base.intention[row] == side
-    assert base.intention_dir_y[row] == (-1.0 if side == LEFT else 1.0)
+    assert base.drivers.u_fixed[row] == 1.0 and base.drivers.intention[row] == side
+    assert base.drivers.intention_dir_y[row] == (-1.0 if side == LEFT else 1.0)
     assert base.metrics.infeasible_intentions == infeasible_before
     base.set_behavior(row, -1.0, KEEP)  # keep stops the change
-    assert base.intention[row] == 0 and not base.lane_change_active[row]
+    assert base.drivers.intention[row] == 0 and not base.drivers.lane_change_active[row]
     # a change toward a missing lane becomes keep and is counted
-    s = base.state
+    s = base.traffic
     leftmost = np.flatnonzero((s.kind == TAE) & (s.lane == 0))
     rightmost = np.flatnonzero((s.kind == TAE) & (s.lane == lanes_count - 1))
     edge, away = (int(leftmost[0]), LEFT) if len(leftmost) else (int(rightmost[0]), RIGHT)
     base.set_behavior(edge, 0.0, away)
-    assert base.intention[edge] == 0
+    assert base.drivers.intention[edge] == 0
     assert base.metrics.infeasible_intentions == infeasible_before + 1
     with pytest.raises(ValueError, match="TAE"):
         base.set_behavior([0], 0.0, KEEP)  # the ego
@@ -124,7 +124,7 @@ def test_actions_reach_the_env_latents():
     top = len(env.levels) - 1
     obs, _, _, _, infos = env.step({a: np.array([top, KEEP]) for a in env.agents})
     for a in env.agents:
-        assert env.base.u_fixed[env.rows[a]] == -3.0
+        assert env.base.drivers.u_fixed[env.rows[a]] == -3.0
         assert infos[a]["aggressiveness"] == 3.0 and infos[a]["intention"] == "keep"
         assert obs[a][9] == pytest.approx(1.0)  # current aggressiveness / 3
         assert obs[a][10] == 1.0  # keep one-hot
@@ -205,7 +205,7 @@ def test_forced_near_miss_rewards_every_adversary_once():
     env.reset(seed=0)
     agent = env.agents[0]
     place(env, env.rows[agent], 0, 5.3)  # 0.3 m bumper gap, same speed
-    env.base.state.speed[env.rows[agent]] += 1.0  # pulling away
+    env.base.traffic.speed[env.rows[agent]] += 1.0  # pulling away
     _, rewards, _, _, infos = env.step(neutral(env))
     assert env.episode_summary()["near_miss"] and not env.episode_summary()["ego_collision"]
     for a in rewards:
@@ -218,7 +218,7 @@ def test_forced_near_miss_rewards_every_adversary_once():
 def test_crashed_agents_are_removed_and_never_come_back():
     env = small_env()
     env.reset(seed=0)
-    s = env.base.state
+    s = env.base.traffic
     agent = env.agents[0]
     row = env.rows[agent]
     others = [int(r) for r in np.flatnonzero(s.kind == TAE) if int(r) not in env.rows.values()]
@@ -281,7 +281,7 @@ def test_vec_env_slots_dead_agents_and_auto_reset():
     assert len(infos) == k and rewards.dtype == np.float32
     assert dones[n_live:].all() and all(infos[i]["dead"] for i in range(n_live, k))
     assert not dones[:n_live].any()
-    first_ep = env.base.state.x.copy()
+    first_ep = env.base.traffic.x.copy()
     obs, rewards, dones, infos = vec.step(actions)  # 2 s: the episode truncates and auto-resets
     assert dones.all() and vec.episodes == 1 and len(vec.episode_log) == 1
     assert set(vec.totals) >= {"ego_at_fault", "near_miss"}
@@ -289,7 +289,7 @@ def test_vec_env_slots_dead_agents_and_auto_reset():
         assert infos[i]["TimeLimit.truncated"] is True
         assert infos[i]["terminal_observation"].shape == vec.observation_space.shape
         assert infos[i]["episode"]["l"] == 2
-    assert not np.array_equal(first_ep[: env.base.state.n], env.base.state.x[: len(first_ep)])
+    assert not np.array_equal(first_ep[: env.base.traffic.n], env.base.traffic.x[: len(first_ep)])
     assert obs[: len(env.agents)].any()  # the new episode's first observations
     assert vec.get_attr("k") == [k] * k and vec.env_is_wrapped(object) == [False] * k
     vec.close()

@@ -1,0 +1,181 @@
+"""Lane changes: the lane-change process of free TAE drivers, feasibility, gap acceptance, route changes before a
+lane ends, and the MOBIL lane changes of the IDM vehicles; functions over a :class:`tae_env.scene.Scene`."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from tae_env import traffic
+from tae_env.scene import OBSTACLE, Scene
+from tae_env.traffic import IDM
+
+#: A lane that ends within this distance (m) makes its TAE vehicles change toward the continuing lane.
+LANE_END_WARNING_M = 150.0
+#: Length (s) of the window over which intention labels and probabilities are defined (2 s history + 3 s future).
+INTENTION_WINDOW_S = 5.0
+
+
+def lane_change_process(scene: Scene, rows: np.ndarray, rng: np.random.Generator) -> None:
+    """Free rows start a lane change with the probability of one in this replan interval.
+
+    TAE's intention probabilities (or, under ``sample``, the training data's class frequencies) are for a 5 s
+    window; a free vehicle starts a left / right change in an interval of ``replan_interval`` seconds with
+    probability ``p_k * replan_interval / 5 s``, so the lane-change rate matches them. Draws one uniform per free
+    row from ``rng``.
+    """
+    d = scene.drivers
+    free = rows[(d.intention[rows] < 0) & (scene.traffic.lane[rows] >= 0)]
+    if not len(free):
+        return
+    prior = scene.policy.intention_prior / scene.policy.intention_prior.sum()
+    probs = np.where(d.use_prior_rates[free, None], prior[None, :], d.change_probs[free])
+    scale = scene.config["replan_interval"] / INTENTION_WINDOW_S
+    draw = rng.random(len(free))
+    p_left, p_right = probs[:, 1] * scale, probs[:, 2] * scale
+    left = draw < p_left
+    right = ~left & (draw < p_left + p_right)
+    go = free[left | right]
+    if len(go):
+        d.intention[go] = np.where(left[left | right], 1, 2)
+        start_lane_changes(scene, go, count_infeasible=False)
+
+
+def start_lane_changes(scene: Scene, rows: np.ndarray, count_infeasible: bool) -> None:
+    """Check the lane changes of ``rows`` (their ``intention`` 1 / 2): infeasible ones (no lane on that side) go
+    back to their baseline (commanded ones, ``count_infeasible``, become keep and are counted); the others start
+    once the target lane has a gap the driver accepts (see :func:`gaps_accepted`)."""
+    if not len(rows):
+        return
+    s, d = scene.traffic, scene.drivers
+    centre_y = scene.lane_context.centre_y
+    direction = np.where(d.intention[rows] == 1, -1.0, 1.0)
+    width = scene.lanes.width[s.lane[rows].clip(0)]
+    feasible = scene.lanes.lane_exists(s.x[rows] + 2.0 * s.speed[rows], centre_y[rows] + direction * width)
+    if count_infeasible:
+        scene.metrics.infeasible_intentions += int((~feasible).sum())
+        d.intention[rows[~feasible]] = 0
+    else:
+        d.intention[rows[~feasible]] = d.baseline[rows[~feasible]]
+    ok = rows[feasible]
+    d.intention_dir_y[ok] = direction[feasible]
+    d.intention_start_y[ok] = centre_y[ok]
+    d.lane_change_active[ok] = False
+
+
+def lane_change_target_y(scene: Scene, rows: np.ndarray) -> np.ndarray:
+    """[R] lane-centre y (m) each changing row is heading for."""
+    d = scene.drivers
+    return d.intention_start_y[rows] + d.intention_dir_y[rows] * scene.lanes.width[scene.traffic.lane[rows].clip(0)]
+
+
+def gaps_accepted(scene: Scene, rows: np.ndarray) -> np.ndarray:
+    """[R] bool: the lane each row wants to move to has an acceptable gap.
+
+    A driver accepts a front and a rear bumper gap of at least ``max(min_gap_m, fraction * tau * v)`` with its
+    own time headway tau (s) and the speed v of the vehicle behind the gap (its own for the front gap), after
+    ``horizon_s`` seconds of closing at the present speeds (config ``gap_acceptance``): aggressive drivers cut in
+    closer.
+    Vehicles within 2 m of the target lane's centre count.
+    """
+    s = scene.traffic
+    mu, sigma = scene.tae_prior
+    target_y = lane_change_target_y(scene, rows)
+    tau = np.exp(mu + sigma * np.nan_to_num(scene.drivers.u_fixed[rows]))
+    others = s.active & (s.kind != OBSTACLE)
+    dx = s.x[None, :] - s.x[rows, None]  # [R, N]
+    in_lane = (np.abs(s.y[None, :] - target_y[:, None]) < 2.0) & others[None, :]
+    in_lane[np.arange(len(rows)), rows] = False
+    half = 0.5 * (s.length[None, :] + s.length[rows, None])
+    # gaps as they will be at the end of the manoeuvre if everyone keeps their speed
+    closing = s.speed[None, :] - s.speed[rows, None]  # [R, N]: + = the other is faster
+    ga = scene.config["gap_acceptance"]
+    need_front = np.maximum(ga["min_gap_m"], ga["fraction"] * tau * s.speed[rows])
+    if ga["imposed_decel_mps2"] > 0.0:
+        # the new follower (and the changer toward its new leader) keeps closing for horizon_s seconds, then
+        # brakes; the driver accepts the braking this asks for up to b(tau) = b_ref (tau_median / tau)^exponent
+        react = ga["horizon_s"]
+        front_now = np.where(in_lane & (dx >= 0), dx - half, np.inf)
+        rear_now = np.where(in_lane & (dx < 0), -dx - half, np.inf)
+        front_row, rear_row = front_now.argmin(axis=1), rear_now.argmin(axis=1)
+        front, rear = front_now.min(axis=1), rear_now.min(axis=1)
+        idx = np.arange(len(rows))
+        close_f = np.where(np.isfinite(front), np.maximum(-closing[idx, front_row], 0.0), 0.0)
+        close_r = np.where(np.isfinite(rear), np.maximum(closing[idx, rear_row], 0.0), 0.0)
+        need_rear = np.maximum(ga["min_gap_m"], ga["fraction"] * tau * s.speed[rear_row])
+        room_f = np.maximum(front - close_f * react - ga["min_gap_m"], 0.1)
+        room_r = np.maximum(rear - close_r * react - ga["min_gap_m"], 0.1)
+        b = ga["imposed_decel_mps2"] * (math.exp(mu) / tau) ** ga["decel_exponent"]
+        ok_decel = (close_f**2 / (2 * room_f) <= b) & (close_r**2 / (2 * room_r) <= b)
+        return (front >= need_front) & (rear >= need_rear) & ok_decel
+    horizon = ga["horizon_s"]
+    front_gap = np.where(in_lane & (dx >= 0), dx - half + np.minimum(closing, 0.0) * horizon, np.inf)
+    rear_gap = np.where(in_lane & (dx < 0), -dx - half - np.maximum(closing, 0.0) * horizon, np.inf)
+    front = front_gap.min(axis=1)
+    rear = rear_gap.min(axis=1)
+    rear_row = rear_gap.argmin(axis=1)
+    need_rear = np.maximum(ga["min_gap_m"], ga["fraction"] * tau * s.speed[rear_row])
+    return (front >= need_front) & (rear >= need_rear)
+
+
+def update_gap_acceptance(scene: Scene, rows: np.ndarray) -> None:
+    """Changes of ``rows`` waiting for a gap start when it is accepted; a change still short of the lane boundary
+    whose gap has closed is given up (the driver steers back and waits for another gap)."""
+    d = scene.drivers
+    pending = rows[(d.intention[rows] > 0) & ~d.lane_change_active[rows]]
+    if len(pending):
+        d.lane_change_active[pending[gaps_accepted(scene, pending)]] = True
+    under_way = rows[
+        d.lane_change_active[rows] & (np.abs(scene.lane_context.centre_y[rows] - d.intention_start_y[rows]) < 0.5)
+    ]
+    if len(under_way):
+        d.lane_change_active[under_way[~gaps_accepted(scene, under_way)]] = False
+
+
+def update_intentions(scene: Scene) -> None:
+    """Finish completed lane changes (back to baseline) and start route lane changes before a lane ends."""
+    s, d = scene.traffic, scene.drivers
+    lt = scene.lanes
+    active = ((d.intention > 0) & s.active).nonzero()[0]
+    if len(active):
+        shift = (scene.lane_context.centre_y[active] - d.intention_start_y[active]) * d.intention_dir_y[active]
+        done = active[shift > 2.0]
+        d.intention[done] = d.baseline[done]
+        d.lane_change_active[done] = False
+        scene.metrics.lane_changes_done += len(done)
+    rows = (scene.kinds.tae & s.active & (s.lane >= 0) & (d.intention <= 0)).nonzero()[0]
+    if len(rows):
+        lane = s.lane[rows]
+        ends = (lt.successor[lane] < 0) & (lt.x_end[lane] < lt.road_end_x - 1.0)
+        soon = ends & (lt.x_end[lane] - s.x[rows] < LANE_END_WARNING_M)
+        side = np.where(lt.left[lane] >= 0, 1, np.where(lt.right[lane] >= 0, 2, 0))
+        go = rows[soon & (side > 0)]
+        if len(go):
+            d.intention[go] = side[soon & (side > 0)]
+            start_lane_changes(scene, go, count_infeasible=False)
+
+
+def idm_lane_changes(scene: Scene) -> None:
+    """MOBIL lane changes of the IDM vehicles, decided at every replan (as highway-env's IDM vehicles do)."""
+    s, d = scene.traffic, scene.drivers
+    if not scene.kinds.has_idm:
+        return
+    done = ~np.isnan(d.idm_target_y) & (np.abs(s.y - np.nan_to_num(d.idm_target_y)) < 0.3)
+    d.idm_target_y[done] = np.nan
+    rows = ((s.kind == IDM) & s.active & ~s.crashed & np.isnan(d.idm_target_y) & (s.lane >= 0)).nonzero()[0]
+    if not len(rows):
+        return
+    ctx = scene.lane_context
+    own = traffic.idm_acceleration(s, ctx.lead, ctx.lead_gap)[rows]
+    width = scene.lanes.width[s.lane[rows]]
+    best = np.full(len(rows), -np.inf)
+    target = np.full(len(rows), np.nan)
+    for side in (-1.0, 1.0):
+        y = ctx.centre_y[rows] + side * width
+        y = np.where(scene.lanes.lane_exists(s.x[rows], y), y, np.nan)
+        gain = traffic.mobil_targets(s, rows, y, own)
+        better = gain > np.maximum(best, traffic.MOBIL_THRESHOLD)
+        best = np.where(better, gain, best)
+        target = np.where(better, y, target)
+    d.idm_target_y[rows] = target
