@@ -82,7 +82,7 @@ def default_config(scenario: str) -> dict[str, Any]:
         "gap_acceptance": dict(DEFAULT_GAP_ACCEPTANCE),  # lane-change gaps: max(min_gap_m, fraction*tau*v)
         "reaction_time_s": 0.0,  # s a TAE driver takes from a danger to emergency braking (0 = at once)
         "show_plans": False,  # draw the TAE plans in rgb_array frames
-        "torch_threads": 1,  # torch and BLAS threads set at construction; None leaves their settings alone
+        "torch_threads": 1,  # torch/BLAS threads inside TAE inference only, restored after; None = process setting
         "inference_backend": "cpu",  # TAE inference: "cpu" (compiled numpy), "torchscript" or "eager" (torch)
     }
     if scenario == "merge":

@@ -8,6 +8,8 @@ The Gymnasium classes hold the API (config, spaces, reset, step, render, close, 
 
 from __future__ import annotations
 
+import threading
+
 import gymnasium as gym
 import numpy as np
 from highway_env import utils
@@ -27,7 +29,7 @@ from tae_env.replanning import FALLBACK_REASONS, LANE_CENTRING_S, replan
 from tae_env.road_geometry import LaneTable
 from tae_env.scene import DriverState, LaneContext, Scene
 from tae_env.spawning import make_ego, spawn_scene
-from tae_env.tae_policy import TAEPolicy, load_model, set_threads
+from tae_env.tae_policy import TAEPolicy, load_model
 from tae_env.tracking import EMERGENCY_DECEL_MPS2
 from tae_env.traffic import OBSTACLE, TAE, HistoryBuffer, TrafficState
 from tae_env.vehicles import ArrayRoad, ArrayVehicle
@@ -51,15 +53,21 @@ HIGHWAY_LENGTH_M = 10_000.0
 MERGE_END_X_M = 370.0
 
 _ROADS: dict[tuple, tuple] = {}
+_ROADS_LOCK = threading.Lock()
 
 
-def _road_assets(key: tuple, make_network, model, backend: str) -> tuple[RoadNetwork, LaneTable, TAEPolicy]:
-    """Network, lane table and TAE policy of a road, built once per process (they are static)."""
-    full_key = (*key, id(model), backend)
-    if full_key not in _ROADS:
-        network = make_network()
-        _ROADS[full_key] = (network, LaneTable(network), TAEPolicy(model, network, backend=backend))
-    return _ROADS[full_key]
+def _road_assets(
+    key: tuple, make_network, model, backend: str, threads: int | None
+) -> tuple[RoadNetwork, LaneTable, TAEPolicy]:
+    """Network, lane table and TAE policy of a road, built once per process (they are static; the policy's
+    inference is serialized by its lock, see :class:`tae_env.tae_policy.TAEPolicy`)."""
+    full_key = (*key, id(model), backend, threads)
+    with _ROADS_LOCK:
+        if full_key not in _ROADS:
+            network = make_network()
+            policy = TAEPolicy(model, network, backend=backend, threads=threads)
+            _ROADS[full_key] = (network, LaneTable(network), policy)
+        return _ROADS[full_key]
 
 
 class _TAEStress:
@@ -81,8 +89,6 @@ class _TAEStress:
                 f"render_mode {render_mode!r} is not supported; use one of {self.metadata['render_modes']}"
             )
         cfg = validate_config(config, self.SCENARIO)
-        if cfg["torch_threads"] is not None:
-            set_threads(cfg["torch_threads"])
         self.model, self.model_metadata = load_model(cfg["checkpoint"])
         self.scene: Scene | None = None
         self._episode_behavior: dict | None = None
@@ -201,7 +207,8 @@ class _TAEStress:
 
     def _assets(self, make_network) -> tuple[RoadNetwork, LaneTable, TAEPolicy]:
         key = (self.SCENARIO, self.config["lanes_count"], float(self.config["duration"]))
-        return _road_assets(key, make_network, self.model, self.config["inference_backend"])
+        cfg = self.config
+        return _road_assets(key, make_network, self.model, cfg["inference_backend"], cfg["torch_threads"])
 
     def _reset(self) -> None:
         cfg = self.config
@@ -431,9 +438,10 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
     reaches the lane boundary is given up; ``imposed_decel_mps2 = 0`` uses the gaps projected over ``horizon_s``
     at the present speeds instead), reaction_time_s (0 s: a TAE driver who needs emergency braking brakes that many
     seconds after the danger began; the danger ends when the braking needed falls under half the 3 m/s^2 level),
-    show_plans, torch_threads (torch and BLAS threads, 1), inference_backend (``"cpu"``: TAE's compiled CPU twin;
-    ``"torchscript"`` or ``"eager"``: the torch module; the same plans to float32 rounding). Unknown keys and bad
-    values raise ``ValueError``.
+    show_plans, torch_threads (torch and BLAS threads of TAE's inference, 1: set for each inference call and
+    restored after, so the process's settings stay as they were; None runs it with them), inference_backend
+    (``"cpu"``: TAE's compiled CPU twin; ``"torchscript"`` or ``"eager"``: the torch module; the same plans to
+    float32 rounding). Unknown keys and bad values raise ``ValueError``.
 
     Programs: ``sample`` draws each vehicle's aggressiveness from the prior and its intention from the training
     data's class frequencies (with ``shift`` s, the background draws come from N(-s, 1) instead of the prior

@@ -14,6 +14,8 @@ from __future__ import annotations
 import logging
 import threading
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -37,10 +39,16 @@ _LOG = logging.getLogger(__name__)
 #: Seconds a first replan may take (numba loading its cache) before the user is told the kernels are compiling.
 COMPILE_NOTICE_S = 3.0
 _BLAS_THREADS: list[int] = []
+#: Held by every inference call: policies are shared by the envs of a road, and their scratch buffers (and the
+#: thread limits below) must not be used by two threads at once.
+_INFERENCE_LOCK = threading.RLock()
+_BLAS_LIBS: list = []  # (set, get) of the BLAS threads of each loaded BLAS library, found on first use
 
 
 def set_threads(threads: int) -> None:
-    """Process-wide intra-op threads of torch and of the BLAS libraries behind numpy and the ``"cpu"`` backend."""
+    """Process-wide intra-op threads of torch and of the BLAS libraries behind numpy and the ``"cpu"`` backend
+    (for scripts that want them; the envs limit threads only inside their inference, see
+    :func:`inference_threads`)."""
     if torch.get_num_threads() != threads:
         torch.set_num_threads(threads)
     if _BLAS_THREADS != [threads]:
@@ -48,6 +56,51 @@ def set_threads(threads: int) -> None:
 
         threadpool_limits(threads, user_api="blas")
         _BLAS_THREADS[:] = [threads]
+
+
+def _blas_libraries() -> list:
+    """Setters and getters of the BLAS threads of the libraries loaded in the process (numpy's, scipy's), as
+    (set, get) pairs.
+
+    threadpoolctl ignores OpenBLAS limits set from any thread but the first that set one (so that threads do not
+    fight over the process-wide pool); :func:`inference_threads` serializes its callers, so it uses the library's
+    own setter (threadpoolctl's ``_real_set_num_threads`` where it has one).
+    """
+    if not _BLAS_LIBS:
+        from threadpoolctl import ThreadpoolController
+
+        for lib in ThreadpoolController().select(user_api="blas").lib_controllers:
+            _BLAS_LIBS.append((getattr(lib, "_real_set_num_threads", lib.set_num_threads), lib.get_num_threads))
+    return _BLAS_LIBS
+
+
+@contextmanager
+def inference_threads(threads: int | None, torch_too: bool = True) -> Iterator[None]:
+    """Hold the process's inference lock and, with ``threads``, run with that many BLAS threads (and torch
+    intra-op threads unless ``torch_too`` is False), restoring the process's settings afterwards.
+
+    ``threads`` None leaves the thread settings alone (the lock is still held).
+    """
+    with _INFERENCE_LOCK:
+        if threads is None:
+            yield
+            return
+        torch_before = torch.get_num_threads() if torch_too else threads
+        blas = _blas_libraries()
+        blas_before = [get() for _, get in blas]
+        if torch_before != threads:
+            torch.set_num_threads(threads)
+        for (set_threads_of, _), n in zip(blas, blas_before, strict=True):
+            if n != threads:
+                set_threads_of(threads)
+        try:
+            yield
+        finally:
+            for (set_threads_of, _), n in zip(blas, blas_before, strict=True):
+                if n != threads:
+                    set_threads_of(n)
+            if torch_before != threads:
+                torch.set_num_threads(torch_before)
 
 
 def load_model(checkpoint: str | Path | None) -> tuple[TAE, dict]:
@@ -101,11 +154,21 @@ class TAEPolicy:
         model: a trained TAE (eval mode).
         network: the highway-env road network the vehicles drive on; its lane graph is encoded once.
         backend: one of :data:`BACKENDS` (see the module docstring).
+        threads: torch and BLAS threads of its inference (set for each call and restored after, see
+            :func:`inference_threads`); None = the process's settings.
+
+    Calls are serialized by a process-wide lock, so one policy may serve envs stepped from several threads.
     """
 
-    def __init__(self, model: TAE, network, backend: str = "cpu") -> None:
+    def __init__(self, model: TAE, network, backend: str = "cpu", threads: int | None = None) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        self.threads = threads
+        with inference_threads(threads):
+            self._build(model, network, backend)
+
+    def _build(self, model: TAE, network, backend: str) -> None:
+        """Encode the road's lane graph and prepare the backend (the body of the constructor)."""
         self.model = model
         self.backend = backend
         self.traced = backend == "torchscript"
@@ -233,7 +296,11 @@ class TAEPolicy:
             (encoder) and ``window_intention_probs`` [B, 3] (calibrated to the data's class frequencies, see
             :meth:`calibrated_intentions`) as numpy arrays.
         """
-        targets = np.asarray(targets)
+        with inference_threads(self.threads, torch_too=self.cpu is None):
+            return self._encode(states, mask, sizes, np.asarray(targets))
+
+    def _encode(self, states: np.ndarray, mask: np.ndarray, sizes: np.ndarray, targets: np.ndarray) -> dict:
+        """:meth:`encode` under the inference lock."""
         if self.cpu is not None:
             lo, hi, pos, idx, ok, overflow = crop_and_windows(
                 self.lane_x, self.lane_y, states, targets, LANE_CROP_M, LANE_RADIUS_M, MAX_LANE_NODES
@@ -332,10 +399,11 @@ class TAEPolicy:
             The context's numpy entries plus ``plan`` [B, 30, 2] world positions every 0.1 s (m), ``finite`` [B]
             bool (the plan has no NaN or inf) and ``v_desired`` [B] the desired speeds decoded with (m/s).
         """
-        if "cpu" in ctx:
-            return self._decode_cpu(ctx, u_fixed, intention, v_desired)
-        with torch.inference_mode():
-            return self._decode_torch(ctx, u_fixed, intention, v_desired)
+        with inference_threads(self.threads, torch_too="cpu" not in ctx):
+            if "cpu" in ctx:
+                return self._decode_cpu(ctx, u_fixed, intention, v_desired)
+            with torch.inference_mode():
+                return self._decode_torch(ctx, u_fixed, intention, v_desired)
 
     def _decode_torch(
         self, ctx: dict, u_fixed: np.ndarray, intention: np.ndarray, v_desired: np.ndarray | None
