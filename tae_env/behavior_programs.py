@@ -36,9 +36,10 @@ def assign_behaviors(scene: Scene, spec: Mapping[str, Any], spawn_u: np.ndarray)
         return
     states, mask = scene.history.ordered()
     sizes = np.stack([s.length, s.width], 1)
-    ctx = scene.policy.encode(states, mask, sizes, tae_rows)
+    with scene.policy.session():  # one setting of the thread limits for both calls
+        ctx = scene.policy.encode(states, mask, sizes, tae_rows)
+        enc = scene.policy.decode(ctx, np.full(len(tae_rows), np.nan), np.zeros(len(tae_rows), dtype=np.int64))
     scene.tracking.reset_context = ctx  # the first replan happens at the same instant: reuse it
-    enc = scene.policy.decode(ctx, np.full(len(tae_rows), np.nan), np.zeros(len(tae_rows), dtype=np.int64))
     u_enc = np.full(n, np.nan)
     u_enc[tae_rows] = enc["u"]
     d.v_desired[tae_rows] = enc["v_desired"]  # the driver's desired speed, kept for the episode

@@ -34,10 +34,11 @@ def replan(scene: Scene, rng: np.random.Generator) -> None:
     # free rows and changes still waiting for their gap decode as keep
     model_intention = np.where(((commanded > 0) & ~d.lane_change_active[rows]) | (commanded < 0), 0, commanded)
     ctx = reset_context
-    if ctx is None or not np.array_equal(ctx["targets"], rows):
-        states, mask = scene.history.ordered()
-        ctx = scene.policy.encode(states, mask, np.stack([s.length, s.width], 1), rows)
-    out = scene.policy.decode(ctx, d.u_fixed[rows], model_intention, d.v_desired[rows])
+    with scene.policy.session():  # one setting of the thread limits for both calls
+        if ctx is None or not np.array_equal(ctx["targets"], rows):
+            states, mask = scene.history.ordered()
+            ctx = scene.policy.encode(states, mask, np.stack([s.length, s.width], 1), rows)
+        out = scene.policy.decode(ctx, d.u_fixed[rows], model_intention, d.v_desired[rows])
     plan = out["plan"]
     finite = out["finite"]
     d.change_probs[rows] = out["window_intention_probs"]

@@ -15,7 +15,7 @@ import logging
 import threading
 import warnings
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +42,7 @@ _BLAS_THREADS: list[int] = []
 #: Held by every inference call: policies are shared by the envs of a road, and their scratch buffers (and the
 #: thread limits below) must not be used by two threads at once.
 _INFERENCE_LOCK = threading.RLock()
+_ACTIVE_LIMITS: list[tuple[int, bool]] = []  # the (threads, torch_too) in force, outermost first (under the lock)
 _BLAS_LIBS: list = []  # (set, get) of the BLAS threads of each loaded BLAS library, found on first use
 
 
@@ -79,12 +80,14 @@ def inference_threads(threads: int | None, torch_too: bool = True) -> Iterator[N
     """Hold the process's inference lock and, with ``threads``, run with that many BLAS threads (and torch
     intra-op threads unless ``torch_too`` is False), restoring the process's settings afterwards.
 
-    ``threads`` None leaves the thread settings alone (the lock is still held).
+    ``threads`` None leaves the thread settings alone (the lock is still held); inside an enclosing call with the
+    same limits nothing is set again.
     """
     with _INFERENCE_LOCK:
-        if threads is None:
+        if threads is None or (threads, torch_too) in _ACTIVE_LIMITS:
             yield
             return
+        _ACTIVE_LIMITS.append((threads, torch_too))
         torch_before = torch.get_num_threads() if torch_too else threads
         blas = _blas_libraries()
         blas_before = [get() for _, get in blas]
@@ -101,6 +104,7 @@ def inference_threads(threads: int | None, torch_too: bool = True) -> Iterator[N
                     set_threads_of(n)
             if torch_before != threads:
                 torch.set_num_threads(torch_before)
+            _ACTIVE_LIMITS.pop()
 
 
 def load_model(checkpoint: str | Path | None) -> tuple[TAE, dict]:
@@ -166,6 +170,11 @@ class TAEPolicy:
         self.threads = threads
         with inference_threads(threads):
             self._build(model, network, backend)
+
+    def session(self) -> AbstractContextManager[None]:
+        """The lock and thread limits of this policy's inference (see :func:`inference_threads`), for a caller
+        that runs several calls in a row: calls inside it do not set the limits again."""
+        return inference_threads(self.threads, torch_too=self.cpu is None)
 
     def _build(self, model: TAE, network, backend: str) -> None:
         """Encode the road's lane graph and prepare the backend (the body of the constructor)."""
@@ -296,7 +305,7 @@ class TAEPolicy:
             (encoder) and ``window_intention_probs`` [B, 3] (calibrated to the data's class frequencies, see
             :meth:`calibrated_intentions`) as numpy arrays.
         """
-        with inference_threads(self.threads, torch_too=self.cpu is None):
+        with self.session():
             return self._encode(states, mask, sizes, np.asarray(targets))
 
     def _encode(self, states: np.ndarray, mask: np.ndarray, sizes: np.ndarray, targets: np.ndarray) -> dict:
@@ -399,7 +408,7 @@ class TAEPolicy:
             The context's numpy entries plus ``plan`` [B, 30, 2] world positions every 0.1 s (m), ``finite`` [B]
             bool (the plan has no NaN or inf) and ``v_desired`` [B] the desired speeds decoded with (m/s).
         """
-        with inference_threads(self.threads, torch_too="cpu" not in ctx):
+        with self.session():
             if "cpu" in ctx:
                 return self._decode_cpu(ctx, u_fixed, intention, v_desired)
             with torch.inference_mode():
@@ -463,4 +472,5 @@ class TAEPolicy:
         v_desired: np.ndarray | None = None,
     ) -> dict[str, np.ndarray]:
         """:meth:`encode` then :meth:`decode`: one batched pass for all ``targets`` (see both for the arrays)."""
-        return self.decode(self.encode(states, mask, sizes, targets), u_fixed, intention, v_desired)
+        with self.session():
+            return self.decode(self.encode(states, mask, sizes, targets), u_fixed, intention, v_desired)

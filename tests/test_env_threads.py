@@ -6,6 +6,7 @@ import threading
 
 import gymnasium as gym
 import numpy as np
+import pytest
 import torch
 
 import tae_env  # noqa: F401 - registers the env ids
@@ -53,8 +54,8 @@ def test_make_and_step_leave_thread_settings_alone_and_limit_inference():
         _set_blas_threads(blas_before)
 
 
-def _episode(seed: int, steps: int, start: threading.Barrier | None = None) -> list[np.ndarray]:
-    env = gym.make("TAE-Stress-v0", config=CONFIG).unwrapped
+def _episode(seed: int, steps: int, backend: str, start: threading.Barrier | None = None) -> list[np.ndarray]:
+    env = gym.make("TAE-Stress-v0", config={**CONFIG, "inference_backend": backend}).unwrapped
     out = [env.reset(seed=seed)[0]]
     if start is not None:
         start.wait()
@@ -64,17 +65,18 @@ def _episode(seed: int, steps: int, start: threading.Barrier | None = None) -> l
     return out
 
 
-def test_envs_stepped_from_two_threads_match_their_single_threaded_runs():
+@pytest.mark.parametrize("backend", ["cpu", "torchscript"])
+def test_envs_stepped_from_two_threads_match_their_single_threaded_runs(backend):
     """Two envs on one road (one shared policy) stepped at once from two threads give each one's single-threaded
     run bit for bit, and leave the process's thread settings as they were."""
     steps = 6
-    alone = {seed: _episode(seed, steps) for seed in (0, 1)}
+    alone = {seed: _episode(seed, steps, backend) for seed in (0, 1)}
     settings = (torch.get_num_threads(), _blas_threads())
     together: dict[int, list[np.ndarray]] = {}
     start = threading.Barrier(2)
 
     def run(seed: int) -> None:
-        together[seed] = _episode(seed, steps, start)
+        together[seed] = _episode(seed, steps, backend, start)
 
     threads = [threading.Thread(target=run, args=(seed,)) for seed in (0, 1)]
     for t in threads:
