@@ -111,7 +111,7 @@ def run_episode(task: tuple[str, dict, dict, int, int, int]) -> dict:
     pos, ok = [], []
 
     def record(env) -> None:
-        s, rows = env.state, env.bg_rows
+        s, rows = env.traffic, env.bg_rows
         pos.append(np.stack([s.x[rows], s.y[rows]], -1))
         ok.append(s.active[rows] & ~s.crashed[rows])
 
