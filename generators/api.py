@@ -21,8 +21,9 @@ import torch
 from torch.nn import functional as fnn
 
 from generators.labels import INTENTIONS
+from generators.latent_sets import candidate_latents, decode_latent_sets
 from generators.tae import N_INTENTIONS, TAE
-from generators.training import candidate_latents, decode_latent_sets, model_inputs
+from generators.training import model_inputs
 
 BEHAVIOR_NAMES = ("most_likely", "aggressive", "conservative", "left", "right", "forward")
 

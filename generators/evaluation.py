@@ -29,14 +29,9 @@ from sklearn.mixture import BayesianGaussianMixture
 from generators.atomic_io import json_safe
 from generators.errors import BadInput
 from generators.labels import INTENTIONS
+from generators.latent_sets import candidate_latents, decode_latent_sets, generation_latents
 from generators.tae import TAE
-from generators.training import (
-    _to_tensors,
-    candidate_latents,
-    decode_latent_sets,
-    generation_latents,
-    model_inputs,
-)
+from generators.training import _to_tensors, model_inputs
 
 SWEEP_OFFSETS = (-3.0, -2.0, -1.0, 0.0, 0.5, 1.0, 1.5)
 DPGMM_THRESHOLDS = (0.05, 0.03, 0.01)

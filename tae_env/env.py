@@ -462,10 +462,11 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
       episode of the benchmark sweeps (``inference_backend="torchscript"`` runs the torch module as before).
       Collision fault within v0: an offset collision in which neither vehicle drifts toward the other now blames
       the rear vehicle (before: the first of the pair's rows).
-      Package 0.2.0 bundles a retrained TAE (sha256 ``db6be3c1...``), so its traffic differs from 0.1.0's; results
-      of 0.1.0 are rerun with ``config={"checkpoint": str(generators.model_store.previous_checkpoint_path("0.1.0"))}``.
-      Package 0.3.0 bundles a TAE retrained with braking urgency in its rollout (sha256 ``37563401...``); results of
-      0.2.0 are rerun with ``previous_checkpoint_path("0.2.0")`` in the same way.
+      Package 0.2.0 bundles a retrained TAE (sha256 ``db6be3c1...``), so its traffic differs from 0.1.0's.
+      Package 0.3.0 bundles a TAE retrained with braking urgency in its rollout (sha256 ``37563401...``). Only the
+      current checkpoint ships; results of an earlier package are rerun with its checkpoint from git history, e.g.
+      ``git show a90defe:generators/data/tae_0.2.0.safetensors > tae_0.2.0.safetensors`` (or ``tae_0.1.0``) and
+      ``config={"checkpoint": "tae_0.2.0.safetensors"}`` (see benchmarks/README.md, "Checkpoints").
     """
 
     SCENARIO = "highway"

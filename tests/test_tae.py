@@ -10,13 +10,11 @@ import torch
 
 from generators import dataset as ds
 from generators.checkpoint import load_checkpoint, read_metadata, save_checkpoint
+from generators.latent_sets import candidate_latents, decode_latent_sets, diversity_loss
 from generators.tae import TAE, TAEConfig
 from generators.training import (
     TAETrainer,
     TrainConfig,
-    candidate_latents,
-    decode_latent_sets,
-    diversity_loss,
     prior_from_labels,
     train_generator,
     train_path_state,
