@@ -13,6 +13,7 @@ import numpy as np
 import pandas as pd
 
 from generators.dataset import SPLITS
+from generators.errors import BadInput
 from generators.input_tables import (
     LineOf,
     canonical_columns,
@@ -80,7 +81,7 @@ def _manifest_rows(path: Path) -> dict[str, dict]:
     try:
         table = pd.read_csv(path)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: cannot read the pair manifest ({exc})") from None
+        raise BadInput(f"{path}: cannot read the pair manifest ({exc})") from None
     if "path" not in table.columns:
         return {}
     rows = {}
@@ -232,7 +233,7 @@ def _tidy_file(path: Path) -> Path | None:
             return path
         first = first_line(path)
         if first is None:
-            raise ValueError(f"{path}: file is empty")
+            raise BadInput(f"{path}: file is empty")
         return path if "pair_id" in first.lower() else None
     for name in ("df.parquet", "df.csv.gz", "df.csv"):
         if (path / name).is_file():
@@ -253,7 +254,7 @@ def cf_pair_records(path: str | Path, window: int = SMOOTH_WINDOW) -> list[tuple
         return [(scene, info) for scene, info, _, _ in _tidy_records(tidy)]
     files = [f for f in list_files(path, ("*.csv",), "car-following pair CSV") if f.name != "manifest.csv"]
     if not files:
-        raise ValueError(f"{path}: no car-following pair CSV files found")
+        raise BadInput(f"{path}: no car-following pair CSV files found")
     return _pair_records(files, window)
 
 
@@ -282,7 +283,7 @@ def headway_reproduction_error(path: str | Path) -> dict:
     path = check_path(path)
     tidy = _tidy_file(path)
     if tidy is None:
-        raise ValueError(f"{path}: not a tidy car-following pair table (needs a pair_id column)")
+        raise BadInput(f"{path}: not a tidy car-following pair table (needs a pair_id column)")
     errors, missing = [], 0
     records = _tidy_records(tidy)
     for scene, info, frames, thw in records:
@@ -295,7 +296,7 @@ def headway_reproduction_error(path: str | Path) -> dict:
         errors.append(np.abs(hw[good] - thw[ok][good]) / thw[ok][good])
     err = np.concatenate(errors) if errors else np.zeros(0)
     if err.size == 0:
-        raise ValueError(f"{tidy}: no rows with both a table time_headway and a computed headway")
+        raise BadInput(f"{tidy}: no rows with both a table time_headway and a computed headway")
     return {
         "median_rel_error": float(np.median(err)),
         "mean_rel_error": float(err.mean()),

@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from generators.errors import BadInput
+
 #: Maps a row position of a read table to its place in the file ("line 17").
 LineOf = Callable[[int], str]
 MAX_SPEED_MPS = 100.0  # faster input speeds mean wrong units
@@ -20,7 +22,7 @@ MAX_SPEED_MPS = 100.0  # faster input speeds mean wrong units
 def check_path(path: str | Path) -> Path:
     path = Path(path)
     if not path.exists():
-        raise ValueError(f"input path {path} does not exist")
+        raise BadInput(f"input path {path} does not exist")
     return path
 
 
@@ -35,7 +37,7 @@ def first_line(path: Path) -> str | None:
                 if line.strip():
                     return line
     except OSError as exc:
-        raise ValueError(f"{path}: cannot read ({exc})") from exc
+        raise BadInput(f"{path}: cannot read ({exc})") from exc
     return None
 
 
@@ -62,7 +64,7 @@ def canonical_columns(
     missing = [c for c in required if c.lower() not in lower]
     if missing:
         found = ", ".join(map(str, df.columns))
-        raise ValueError(f"{path}: missing required column(s) {', '.join(missing)} (found: {found})")
+        raise BadInput(f"{path}: missing required column(s) {', '.join(missing)} (found: {found})")
     rename = {lower[c.lower()]: c for c in (*required, *optional) if c.lower() in lower}
     return df.rename(columns=rename)
 
@@ -79,7 +81,7 @@ def check_numeric(df: pd.DataFrame, path: Path, columns: Iterable[str], line_of:
             i = int(np.argmax(bad))
             value = s.iloc[i]
             what = "a missing value (wrong number of fields?)" if pd.isna(value) else f"non-numeric value {value!r}"
-            raise ValueError(f"{path}: malformed row at {line_of(i)}: column {col} has {what}")
+            raise BadInput(f"{path}: malformed row at {line_of(i)}: column {col} has {what}")
         df[col] = conv.astype(np.float64)
     return df
 
@@ -96,7 +98,7 @@ def read_csv_table(
     """Read a CSV (optionally gzipped) and check it. Returns the frame and ``line_of(row position) -> str``."""
     path = check_path(path)
     if path.is_file() and path.stat().st_size == 0:
-        raise ValueError(f"{path}: file is empty")
+        raise BadInput(f"{path}: file is empty")
     header_lines = 0 if names is not None else 1
     try:
         with warnings.catch_warnings():
@@ -111,26 +113,26 @@ def read_csv_table(
                 low_memory=False,
             )
     except pd.errors.EmptyDataError:
-        raise ValueError(f"{path}: file is empty") from None
+        raise BadInput(f"{path}: file is empty") from None
     except pd.errors.ParserError as exc:
         m = re.search(r"Expected (\d+) fields in line (\d+), saw (\d+)", str(exc))
         if m:
-            raise ValueError(
+            raise BadInput(
                 f"{path}: malformed row at line {m.group(2)}: expected {m.group(1)} fields, saw {m.group(3)}"
             ) from None
-        raise ValueError(f"{path}: cannot parse CSV ({str(exc).strip()})") from None
+        raise BadInput(f"{path}: cannot parse CSV ({str(exc).strip()})") from None
     except pd.errors.ParserWarning:
         head = first_line(path) or ""
         n_expected = len(list(names)) if names is not None else len(head.split("," if sep == "," else None))
         line = _find_bad_field_count(path, sep, n_expected, header_lines + 1)
-        raise ValueError(
+        raise BadInput(
             f"{path}: malformed row at line {line}: wrong number of fields (expected {n_expected})"
         ) from None
     except UnicodeDecodeError as exc:
-        raise ValueError(f"{path}: not a text CSV file ({exc})") from None
+        raise BadInput(f"{path}: not a text CSV file ({exc})") from None
     df = df.dropna(how="all")  # blank lines; the index still counts them
     if df.empty:
-        raise ValueError(f"{path}: no data rows")
+        raise BadInput(f"{path}: no data rows")
     index = df.index.to_numpy()
 
     def line_of(i: int) -> str:
@@ -145,22 +147,22 @@ def read_parquet_table(path: Path) -> pd.DataFrame:
     try:
         import pyarrow  # noqa: F401
     except ImportError:
-        raise ValueError(
+        raise BadInput(
             f"{path}: reading parquet needs pyarrow; install it (pip install pyarrow) or use the .csv.gz export"
         ) from None
     try:
         df = pd.read_parquet(path)
     except Exception as exc:  # pyarrow raises several types for corrupt files
-        raise ValueError(f"{path}: not a readable parquet file ({exc})") from None
+        raise BadInput(f"{path}: not a readable parquet file ({exc})") from None
     if df.empty:
-        raise ValueError(f"{path}: no data rows")
+        raise BadInput(f"{path}: no data rows")
     return df
 
 
 def _check_range(path: Path, line_of: LineOf, values: np.ndarray, bad: np.ndarray, problem: str) -> None:
     if bad.any():
         i = int(np.argmax(bad))
-        raise ValueError(f"{path}: {line_of(i)}: {problem} ({values[i]:.6g})")
+        raise BadInput(f"{path}: {line_of(i)}: {problem} ({values[i]:.6g})")
 
 
 def check_units(path: Path, line_of: LineOf, speed_mps: np.ndarray, lengths_m: Iterable[np.ndarray]) -> None:
@@ -182,5 +184,5 @@ def list_files(path: Path, patterns: tuple[str, ...], what: str) -> list[Path]:
         return [path]
     files = sorted({p for pat in patterns for p in path.rglob(pat) if p.is_file()})
     if not files:
-        raise ValueError(f"{path}: no {what} files ({', '.join(patterns)}) found")
+        raise BadInput(f"{path}: no {what} files ({', '.join(patterns)}) found")
     return files

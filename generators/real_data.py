@@ -34,6 +34,7 @@ from generators.car_following_pairs import (
     read_cf_pairs,
 )
 from generators.dataset import MANIFEST_NAME, SPLITS, base_manifest, finalize_dataset, write_shard
+from generators.errors import BadInput
 from generators.input_tables import LineOf, check_path, check_units, first_line, list_files, read_csv_table
 from generators.track_grid import (
     DEFAULT_WIDTH_M,
@@ -108,12 +109,12 @@ HIGHD_RECORDING_REQUIRED = ("frameRate", "upperLaneMarkings", "lowerLaneMarkings
 def _read_ngsim_file(path: Path) -> tuple[pd.DataFrame, LineOf]:
     first = first_line(path)
     if first is None:
-        raise ValueError(f"{path}: file is empty")
+        raise BadInput(f"{path}: file is empty")
     sep = "," if "," in first else r"\s+"
     tokens = [tok for tok in re.split(r"[,\s]+", first.strip()) if tok]
     has_header = any(re.fullmatch(r"[-+0-9.eE]+", tok) is None for tok in tokens)
     if not has_header and len(tokens) != len(NGSIM_COLUMNS):
-        raise ValueError(
+        raise BadInput(
             f"{path}: line 1 has {len(tokens)} fields; a headerless NGSIM file has the {len(NGSIM_COLUMNS)} native "
             "columns (see NGSIM_FORMAT.md), other layouts need a header"
         )
@@ -222,9 +223,9 @@ def _markings(value, path: Path) -> np.ndarray:
     try:
         out = np.array([float(v) for v in str(value).split(";") if v.strip()])
     except ValueError:
-        raise ValueError(f"{path}: lane markings {value!r} are not ';'-separated numbers") from None
+        raise BadInput(f"{path}: lane markings {value!r} are not ';'-separated numbers") from None
     if len(out) < 2 or np.any(np.diff(out) <= 0):
-        raise ValueError(f"{path}: lane markings {value!r} need at least two increasing y values (m)")
+        raise BadInput(f"{path}: lane markings {value!r} need at least two increasing y values (m)")
     return out
 
 
@@ -232,20 +233,20 @@ def _highd_records(path: str | Path) -> list[tuple[SceneTracks, dict]]:
     root = check_path(path)
     track_files = [root] if root.is_file() else sorted(root.glob("*_tracks.csv"))
     if not track_files:
-        raise ValueError(f"{root}: no highD NN_tracks.csv files found")
+        raise BadInput(f"{root}: no highD NN_tracks.csv files found")
     records = []
     for tf in track_files:
         rec = tf.name[: -len("_tracks.csv")]
         meta_f, rec_f = tf.with_name(f"{rec}_tracksMeta.csv"), tf.with_name(f"{rec}_recordingMeta.csv")
         for f in (meta_f, rec_f):
             if not f.is_file():
-                raise ValueError(f"{tf}: the matching highD file {f.name} is missing")
+                raise BadInput(f"{tf}: the matching highD file {f.name} is missing")
         rmeta, _ = read_csv_table(rec_f, HIGHD_RECORDING_REQUIRED, ("frameRate",))
         meta, _ = read_csv_table(meta_f, HIGHD_META_REQUIRED, HIGHD_META_REQUIRED)
         tr, line_of = read_csv_table(tf, HIGHD_TRACKS_REQUIRED, HIGHD_TRACKS_REQUIRED)
         rate = float(rmeta["frameRate"].iloc[0])
         if not rate > 0:
-            raise ValueError(f"{rec_f}: frameRate must be > 0 (Hz), got {rate}")
+            raise BadInput(f"{rec_f}: frameRate must be > 0 (Hz), got {rate}")
         upper = _markings(rmeta["upperLaneMarkings"].iloc[0], rec_f)
         lower = _markings(rmeta["lowerLaneMarkings"].iloc[0], rec_f)
         check_units(
@@ -258,7 +259,7 @@ def _highd_records(path: str | Path) -> list[tuple[SceneTracks, dict]]:
         ids = tr["id"].to_numpy().astype(np.int64)
         unknown = np.setdiff1d(np.unique(ids), np.array(list(direction)))
         if unknown.size:
-            raise ValueError(f"{tf}: track ids {unknown[:5].tolist()} have no row in {meta_f.name}")
+            raise BadInput(f"{tf}: track ids {unknown[:5].tolist()} have no row in {meta_f.name}")
         tr = tr.assign(dir=pd.Series(ids).map(direction).to_numpy())
         for d in (1, 2):
             sub = tr[tr["dir"] == d]
@@ -335,7 +336,7 @@ def _records(fmt: str, path: str | Path) -> list[tuple[SceneTracks, dict]]:
         return _highd_records(path)
     if fmt == "cf-pairs":
         return cf_pair_records(path)
-    raise ValueError(f"unknown format {fmt!r}; expected one of {', '.join(FORMATS)}")
+    raise BadInput(f"unknown format {fmt!r}; expected one of {', '.join(FORMATS)}")
 
 
 def import_dataset(fmt: str, path: str | Path, out: str | Path, seed: int = 0, progress: bool = True) -> dict:
@@ -355,13 +356,13 @@ def import_dataset(fmt: str, path: str | Path, out: str | Path, seed: int = 0, p
     from tqdm.auto import tqdm
 
     if fmt not in FORMATS:
-        raise ValueError(f"unknown format {fmt!r}; expected one of {', '.join(FORMATS)}")
+        raise BadInput(f"unknown format {fmt!r}; expected one of {', '.join(FORMATS)}")
     records = _records(fmt, path)
     if not records:
-        raise ValueError(f"{path}: no scenes found in the input")
+        raise BadInput(f"{path}: no scenes found in the input")
     root = Path(out)
     if root.exists() and any(root.iterdir()):
-        raise ValueError(
+        raise BadInput(
             f"{root} is not empty; choose an empty --out directory (an import is never mixed with other files)"
         )
     root.mkdir(parents=True, exist_ok=True)
@@ -386,7 +387,7 @@ def import_dataset(fmt: str, path: str | Path, out: str | Path, seed: int = 0, p
             }
         )
     if not scenes:
-        raise ValueError(
+        raise BadInput(
             f"{path}: no scene has a vehicle observed for 5 s without a gap (20 history + 30 future frames at 10 Hz); "
             "nothing to import"
         )

@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 from scipy.signal import savgol_filter
 
+from generators.errors import BadInput
 from generators.input_tables import MAX_SPEED_MPS
 from generators.lane_graph import straight_lanes
 from generators.tracks import DT_S, SceneTracks
@@ -229,7 +230,7 @@ def check_jumps(path: Path, t_ms: np.ndarray, x: np.ndarray, y: np.ndarray, same
     if ok.sum() >= 1:
         v = np.hypot(np.diff(x), np.diff(y))[ok] / dt[ok]
         if float(np.median(v)) > MAX_SPEED_MPS:
-            raise ValueError(
+            raise BadInput(
                 f"{path}: positions imply a median speed of {float(np.median(v)):.0f} m/s (> {MAX_SPEED_MPS:.0f} m/s); "
                 "check the position and time units"
             )
@@ -239,5 +240,5 @@ def validated_scene(scene: SceneTracks, path: Path) -> SceneTracks:
     try:
         scene.validate()
     except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
+        raise BadInput(f"{path}: {exc}") from None
     return scene
