@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from generators.atomic_io import atomic_path
+from generators.errors import BadInput
 
 #: Behavior programs the demo offers (see the env docstring).
 DEMO_PROGRAMS = ("sample", "encode", "sweep", "fixed")
@@ -52,9 +53,9 @@ def parse_affected(value: str | int) -> str | int:
         try:
             count = int(str(value).strip())
         except ValueError:
-            raise ValueError(f"--affected {value!r}: expected 'all' or an integer k >= 0") from None
+            raise BadInput(f"--affected {value!r}: expected 'all' or an integer k >= 0") from None
     if count < 0:
-        raise ValueError(f"--affected {value!r}: expected 'all' or an integer k >= 0")
+        raise BadInput(f"--affected {value!r}: expected 'all' or an integer k >= 0")
     return count
 
 
@@ -69,16 +70,16 @@ def parse_values(text: str | None) -> list[dict] | None:
     if not text.lstrip().startswith(("[", "{")):
         path = Path(text)
         if not path.is_file():
-            raise ValueError(f"--values {text!r} is neither JSON text nor an existing .json file")
+            raise BadInput(f"--values {text!r} is neither JSON text nor an existing .json file")
         text, source = path.read_text(), f"--values file {path}"
     try:
         values = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{source} is not valid JSON: {exc}") from None
+        raise BadInput(f"{source} is not valid JSON: {exc}") from None
     if isinstance(values, Mapping):
         values = [values]
     if not isinstance(values, list):
-        raise ValueError(f"{source} must be a JSON list of per-vehicle dicts")
+        raise BadInput(f"{source} must be a JSON list of per-vehicle dicts")
     return values
 
 
@@ -91,19 +92,19 @@ def behavior_spec(
 ) -> dict[str, Any]:
     """The env's ``behavior`` config dict; ``offset`` (sigma) and ``intention`` apply to ``sweep`` only."""
     if program not in DEMO_PROGRAMS:
-        raise ValueError(f"behavior {program!r} is not known; use one of {list(DEMO_PROGRAMS)}")
+        raise BadInput(f"behavior {program!r} is not known; use one of {list(DEMO_PROGRAMS)}")
     spec: dict[str, Any] = {"program": program, "affected": parse_affected(affected)}
     if program == "sweep":
         spec["offset"] = 0.0 if offset is None else float(offset)
         spec["intention"] = intention
     elif offset is not None or intention is not None:
-        raise ValueError(f"--offset and --intention apply to --behavior sweep only (got --behavior {program})")
+        raise BadInput(f"--offset and --intention apply to --behavior sweep only (got --behavior {program})")
     if program == "fixed":
         if not values:
-            raise ValueError('--behavior fixed needs --values, e.g. \'[{"aggressiveness": 2, "intention": "left"}]\'')
+            raise BadInput('--behavior fixed needs --values, e.g. \'[{"aggressiveness": 2, "intention": "left"}]\'')
         spec["values"] = [dict(v) for v in values]
     elif values is not None:
-        raise ValueError(f"--values applies to --behavior fixed only (got --behavior {program})")
+        raise BadInput(f"--values applies to --behavior fixed only (got --behavior {program})")
     return spec
 
 
@@ -116,15 +117,15 @@ def demo_config(
 ) -> dict[str, Any]:
     """The env config of a demo run; ``None`` leaves the env's default vehicles count and duration (s)."""
     if ego not in EGO_MODES:
-        raise ValueError(f"ego {ego!r} is not known; use one of {list(EGO_MODES)}")
+        raise BadInput(f"ego {ego!r} is not known; use one of {list(EGO_MODES)}")
     config: dict[str, Any] = {"behavior": dict(behavior), "show_plans": bool(show_plans)}
     if vehicles is not None:
         if isinstance(vehicles, bool) or not isinstance(vehicles, int) or vehicles < 0:
-            raise ValueError(f"--vehicles {vehicles!r}: expected an integer >= 0 (background vehicles)")
+            raise BadInput(f"--vehicles {vehicles!r}: expected an integer >= 0 (background vehicles)")
         config["vehicles_count"] = vehicles
     if duration is not None:
         if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
-            raise ValueError(f"--duration {duration!r}: expected a number of seconds > 0")
+            raise BadInput(f"--duration {duration!r}: expected a number of seconds > 0")
         config["duration"] = float(duration)
     if ego == "idm":
         config["ego_vehicle_type"] = IDM_EGO_CLASS
@@ -138,16 +139,16 @@ def check_video_path(video: str | os.PathLike | None) -> Path | None:
     path = Path(video)
     suffix = path.suffix.lower()
     if suffix not in VIDEO_SUFFIXES:
-        raise ValueError(f"--video {str(video)!r}: unsupported extension {suffix or '(none)'!r}; use .gif or .mp4")
+        raise BadInput(f"--video {str(video)!r}: unsupported extension {suffix or '(none)'!r}; use .gif or .mp4")
     if suffix == ".mp4":
         try:
             import imageio  # noqa: F401
         except ImportError:
-            raise ValueError(
+            raise BadInput(
                 "--video .mp4 needs imageio with ffmpeg: `pip install imageio[ffmpeg]`, or write a .gif"
             ) from None
     if path.exists() and path.is_dir():
-        raise ValueError(f"--video {str(video)!r} is a directory")
+        raise BadInput(f"--video {str(video)!r} is a directory; give a file name ending in .gif or .mp4")
     return path
 
 
@@ -161,7 +162,7 @@ def write_video(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: floa
     if not frames:
         raise ValueError("no frames to write")
     if not (math.isfinite(fps) and fps > 0):
-        raise ValueError(f"--fps {fps!r}: expected frames per second > 0")
+        raise BadInput(f"--fps {fps!r}: expected frames per second > 0")
     with atomic_path(path, suffix=path.suffix) as tmp:
         if path.suffix.lower() == ".gif":
             from PIL import Image
@@ -268,11 +269,11 @@ def run_demo(
     import tae_env
 
     if env_id not in tae_env.ENV_IDS:
-        raise ValueError(f"unknown env id {env_id!r}; use one of {sorted(tae_env.ENV_IDS)}")
+        raise BadInput(f"unknown env id {env_id!r}; use one of {sorted(tae_env.ENV_IDS)}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ValueError(f"--seed {seed!r}: expected an integer >= 0")
+        raise BadInput(f"--seed {seed!r}: expected an integer >= 0")
     if fps is not None and not (math.isfinite(fps) and fps > 0):
-        raise ValueError(f"--fps {fps!r}: expected frames per second > 0")
+        raise BadInput(f"--fps {fps!r}: expected frames per second > 0")
     video_path = check_video_path(video)
     config = demo_config(behavior or behavior_spec(), ego, vehicles, duration, show_plans)
     env = gym.make(env_id, config=config, render_mode="rgb_array" if video_path else None)
@@ -280,7 +281,7 @@ def run_demo(
         rng = np.random.default_rng(seed)
         n_actions = int(env.action_space.n) if hasattr(env.action_space, "n") else None
         if ego == "random" and n_actions is None:
-            raise ValueError("--ego random needs a discrete action space (DiscreteMetaAction)")
+            raise BadInput("--ego random needs a discrete action space (DiscreteMetaAction)")
         _, reset_info = env.reset(seed=seed)
         behaviors = reset_info.get("behaviors", [])
         frames = [env.render()] if video_path else []
