@@ -39,6 +39,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from agents.adversary_config import AdversaryTrainConfig, add_arguments, config_from_args
 from agents.package_versions import TRAINING_DISTRIBUTIONS, installed_versions
 from generators.atomic_io import atomic_path, atomic_write_json
+from generators.errors import BadInput
 
 #: Episode events summed over a run (keys of ``episode_summary()``).
 COUNTED = ("ego_collision", "ego_at_fault", "near_miss", "adversary_at_fault", "adversary_background_collisions")
@@ -270,7 +271,7 @@ def train_adversary(config: AdversaryTrainConfig, *, command: str | None = None)
     """Train the shared adversary policy; writes ``OUT/model.zip`` and ``OUT/adversary_config.json``."""
     out = Path(config.out)
     if (out / MODEL_NAME).exists():
-        raise ValueError(f"{out / MODEL_NAME} exists; pass a new or empty --out directory")
+        raise BadInput(f"{out / MODEL_NAME} exists; pass a new or empty --out directory")
     out.mkdir(parents=True, exist_ok=True)
     from tae_env.multi_agent import RewardWeights
 
@@ -320,7 +321,7 @@ def load_adversary(path: str | Path) -> tuple[PPO, dict[str, Any]]:
     path = Path(path)
     model_path = path / MODEL_NAME if path.is_dir() else path
     if not model_path.is_file():
-        raise ValueError(f"no adversary model at {model_path}; train one with `tae-stress train-adversary`")
+        raise BadInput(f"no adversary model at {model_path}; train one with `tae-stress train-adversary`")
     record_path = model_path.parent / CONFIG_NAME
     record = json.loads(record_path.read_text()) if record_path.is_file() else {}
     return PPO.load(str(model_path), device="cpu"), record
@@ -343,7 +344,7 @@ class AdversaryController:
 
 # --- command line -----------------------------------------------------------------------------------------------------
 def run_from_args(args: argparse.Namespace) -> int:
-    """Run ``train-adversary`` and print a summary; returns 0 (bad settings raise ``ValueError``)."""
+    """Run ``train-adversary`` and print a summary; returns 0 (bad settings raise ``BadInput``)."""
     config = config_from_args(args)
     command = shlex.join(["tae-stress", *sys.argv[1:]])
     result = train_adversary(config, command=command)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass, field
 
+from generators.errors import BadInput
 from tae_env.config import json_dict_arg
 
 
@@ -42,14 +43,20 @@ class AdversaryTrainConfig:
         for name in ("timesteps", "k", "n_envs", "n_steps"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+                raise BadInput(f"{name} must be an integer >= 1, got {value!r}")
         if not isinstance(self.log_every, int) or self.log_every < 0:
-            raise ValueError(f"log_every must be an integer >= 0, got {self.log_every!r}")
+            raise BadInput(f"log_every must be an integer >= 0, got {self.log_every!r}")
         if not isinstance(self.config, dict):
-            raise ValueError(f"config must be a dict of env config keys, got {type(self.config).__name__}")
+            raise BadInput(f"config must be a dict of env config keys, got {type(self.config).__name__}")
+        from dataclasses import fields
+
         from tae_env.multi_agent import RewardWeights
 
-        RewardWeights(**self.reward_weights)  # raises for unknown keys or bad values
+        allowed = sorted(f.name for f in fields(RewardWeights))
+        unknown = sorted(set(self.reward_weights) - set(allowed))
+        if unknown:
+            raise BadInput(f"unknown reward weights {unknown}; use keys among {allowed}")
+        RewardWeights(**self.reward_weights)  # raises BadInput for bad values
 
 
 # --- command line -----------------------------------------------------------------------------------------------------

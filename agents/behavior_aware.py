@@ -43,6 +43,7 @@ from agents.ego_policy import (
     replace_ego,
     unwrapped,
 )
+from generators.errors import BadInput
 
 
 class PlannedVehicle(IDMVehicle):
@@ -137,7 +138,7 @@ class BehaviorAwarePolicy(EgoPolicy):
     def act(self, obs: np.ndarray, env) -> Any:
         base = unwrapped(env)
         if not hasattr(base.action_space, "n"):
-            raise ValueError("the behavior-aware policy drives DiscreteMetaAction egos; use that action type")
+            raise BadInput("the behavior-aware policy drives DiscreteMetaAction egos; use that action type")
         a = self.assess(env)
         return self._choose(base.vehicle, a["actions"], a["margin"], a["progress"], a["unsafe_after"], a["braking"])
 

@@ -15,6 +15,7 @@ import numpy as np
 
 from agents.rollouts import cached_env, play_episode, run_tasks
 from agents.statistics import mean_interval, wilson_interval
+from generators.errors import BadInput
 
 #: Results format: version 2 writes infinities as "inf" / "-inf" (version 1 wrote null), see generators.atomic_io.
 FORMAT = "tae-stress-eval-agent/2"
@@ -43,11 +44,11 @@ class AgentEvalConfig:
 
     def __post_init__(self) -> None:
         if not isinstance(self.episodes, int) or self.episodes < 1:
-            raise ValueError(f"episodes must be an integer >= 1, got {self.episodes!r}")
+            raise BadInput(f"episodes must be an integer >= 1, got {self.episodes!r}")
         if not isinstance(self.config, dict):
-            raise ValueError(f"config must be a dict of env config keys, got {type(self.config).__name__}")
+            raise BadInput(f"config must be a dict of env config keys, got {type(self.config).__name__}")
         if self.behavior is not None and not self.env.startswith("TAE-Stress"):
-            raise ValueError(f"behavior programs apply to TAE-Stress envs only, not {self.env!r}")
+            raise BadInput(f"behavior programs apply to TAE-Stress envs only, not {self.env!r}")
 
 
 def _behavior_fields(behaviors: list[dict] | None) -> dict:
@@ -71,7 +72,7 @@ def _make_env(cfg: AgentEvalConfig) -> tuple[Any, Any]:
     try:
         env = gym.make(cfg.env, config=dict(cfg.config)) if cfg.config else gym.make(cfg.env)
     except gym.error.Error as exc:
-        raise ValueError(f"cannot make env {cfg.env!r} ({exc}); use TAE-Stress-v0, TAE-Stress-Merge-v0 or a "
+        raise BadInput(f"cannot make env {cfg.env!r} ({exc}); use TAE-Stress-v0, TAE-Stress-Merge-v0 or a "
                          "highway-env id such as highway-v0") from exc  # fmt: skip
     return env, make_policy(cfg.policy)
 

@@ -17,6 +17,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
+from generators.errors import BadInput
+
 BACKENDS = ("local", "ray")
 #: The IDLE meta-action of highway-env's discrete meta-actions: an ego with its own driver model ignores it.
 IDLE_ACTION = 1
@@ -135,22 +137,22 @@ def single_threaded_torch() -> Iterator[None]:
 
 
 def import_ray() -> Any:
-    """The ``ray`` module, or a ValueError that says how to install it."""
+    """The ``ray`` module, or a BadInput that says how to install it."""
     try:
         import ray
     except ImportError as exc:
-        raise ValueError("--backend ray needs Ray: pip install ray (or pip install 'tae-stress[ray]')") from exc
+        raise BadInput("--backend ray needs Ray: pip install ray (or pip install 'tae-stress[ray]')") from exc
     return ray
 
 
 def check_pool(workers: int, backend: str, address: str | None = None) -> None:
-    """Raise a ValueError naming the fix for a bad pool setting (and when Ray is asked for but missing)."""
+    """Raise BadInput naming the fix for a bad pool setting (and when Ray is asked for but missing)."""
     if backend not in BACKENDS:
-        raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+        raise BadInput(f"backend must be 'local' or 'ray', got {backend!r}")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+        raise BadInput(f"workers must be an integer >= 1, got {workers!r}")
     if address and backend != "ray":
-        raise ValueError("--address is for --backend ray")
+        raise BadInput("--address is for --backend ray")
     if backend == "ray":
         import_ray()
 

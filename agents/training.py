@@ -57,6 +57,7 @@ from agents.training_config import (
 )
 from agents.training_envs import build_eval_env, build_vec_env, eval_seeds
 from generators.atomic_io import atomic_write_json
+from generators.errors import BadInput
 
 __all__ = ["ALGO_CLASSES", "TrainAgentConfig", "add_arguments", "load_policy", "run_from_args", "train"]
 
@@ -87,12 +88,12 @@ def _check_out(config: TrainAgentConfig) -> dict[str, Any] | None:
     """Check the run directory; returns the stored train_config.json of a run to resume (None = fresh run)."""
     out = Path(config.out)
     if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} is a file; give a directory")
+        raise BadInput(f"--out {out} is a file; give a directory")
     entries = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
     if not config.resume:
         if entries:
             shown = ", ".join(entries[:5]) + (", ..." if len(entries) > 5 else "")
-            raise ValueError(
+            raise BadInput(
                 f"--out {out} is not empty (holds {shown}); pass --resume to continue the run it holds, "
                 "or give a new or empty directory"
             )
@@ -100,7 +101,7 @@ def _check_out(config: TrainAgentConfig) -> dict[str, Any] | None:
     meta_path = out / "train_config.json"
     if not meta_path.exists():
         if entries:
-            raise ValueError(
+            raise BadInput(
                 f"--resume: {out} holds no train_config.json, so it is not a train-agent run; "
                 "give the directory of the run to continue, or a new or empty one"
             )
@@ -108,11 +109,11 @@ def _check_out(config: TrainAgentConfig) -> dict[str, Any] | None:
     try:
         stored = json.loads(meta_path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"--resume: cannot read {meta_path} ({exc}); give the directory of an intact run") from exc
+        raise BadInput(f"--resume: cannot read {meta_path} ({exc}); give the directory of an intact run") from exc
     diffs = _config_diff(stored.get("config", {}), config)
     if diffs:
         changeable = ", ".join(FLAGS[k] for k in FLAGS if k not in RUN_FIELDS and k != "out")
-        raise ValueError(
+        raise BadInput(
             f"--resume: {out} holds a run with a different config: {'; '.join(diffs)}. Resume with the same "
             f"settings (only {changeable} may change) or give another --out"
         )
@@ -186,7 +187,7 @@ def train(config: TrainAgentConfig, *, command: str | None = None) -> dict[str, 
     eval_env = build_eval_env(config) if config.eval_freq > 0 else None
     try:
         if config.algo == "dqn" and not isinstance(venv.action_space, gym.spaces.Discrete):
-            raise ValueError(
+            raise BadInput(
                 f"DQN needs a Discrete action space; {config.env_id} has {venv.action_space} "
                 '(use --algo ppo, or the env\'s default {"type": "DiscreteMetaAction"} action)'
             )
@@ -335,11 +336,11 @@ def load_policy(path: str | os.PathLike, env: gym.Env | VecEnv | None = None, de
             return cls.load(path, env=env, device=device)
         except Exception as exc:  # not this algorithm's zip
             errors.append(f"{cls.__name__}: {type(exc).__name__}: {exc}")
-    raise ValueError(f"{path} is not a loadable PPO or DQN model ({'; '.join(errors)})")
+    raise BadInput(f"{path} is not a loadable PPO or DQN model ({'; '.join(errors)})")
 
 
 def run_from_args(args: argparse.Namespace) -> int:
-    """Run ``train-agent`` and print a short summary; returns 0 (bad settings raise ``ValueError``)."""
+    """Run ``train-agent`` and print a short summary; returns 0 (bad settings raise ``BadInput``)."""
     config = config_from_args(args)
     command = shlex.join([Path(sys.argv[0]).name or "tae-stress", *sys.argv[1:]])
     with warnings.catch_warnings():

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 import tae_env
+from generators.errors import BadInput
 from tae_env.config import BEHAVIOR_PROGRAMS, json_dict_arg, validate_config
 
 ALGOS = ("ppo", "dqn")
@@ -94,10 +95,8 @@ FLAGS = {
 }
 
 
-def _bad(name: str, value: Any, allowed: str) -> ValueError:
-    return ValueError(
-        f"TrainAgentConfig.{name} ({FLAGS.get(name, name)}) = {value!r} is not allowed; expected {allowed}"
-    )
+def _bad(name: str, value: Any, allowed: str) -> BadInput:
+    return BadInput(f"TrainAgentConfig.{name} ({FLAGS.get(name, name)}) = {value!r} is not allowed; expected {allowed}")
 
 
 def _is_int(value: Any) -> bool:
@@ -124,7 +123,7 @@ def _json_normal(obj: Any) -> Any:
 
 @dataclass(frozen=True)
 class TrainAgentConfig:
-    """Settings of one training run; invalid values raise ``ValueError`` naming the field and what is allowed.
+    """Settings of one training run; invalid values raise ``BadInput`` naming the field and what is allowed.
 
     ``out``: run directory. ``algo``: ppo or dqn. ``env_id``: a TAE-Stress id or a highway-env id (e.g.
     highway-fast-v0, the IDM-traffic baseline). ``behavior`` / ``offset`` (sigma, sweep only): the TAE-Stress
@@ -226,7 +225,7 @@ class TrainAgentConfig:
         try:
             full = validate_config(self.env_config(), _scenario(self.env_id))
         except ValueError as exc:
-            raise ValueError(
+            raise BadInput(
                 f"TrainAgentConfig.config (--env-config) is not a valid {self.env_id} config: {exc}"
             ) from exc
         if self.curriculum and full["behavior"]["program"] not in CURRICULUM_PROGRAMS:

@@ -76,6 +76,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from generators.errors import BadInput
 from tae_env.config import INTENTIONS
 from tae_env.env import OBSTACLE, TAEStressEnv, TAEStressMergeEnv
 from tae_env.traffic import EGO, TAE
@@ -112,7 +113,7 @@ class RewardWeights:
     def __post_init__(self) -> None:
         for name, value in asdict(self).items():
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-                raise ValueError(f"reward weight {name} = {value!r} must be a finite number >= 0")
+                raise BadInput(f"reward weight {name} = {value!r} must be a finite number >= 0")
 
 
 @dataclass(frozen=True)
@@ -229,15 +230,15 @@ class AdversaryParallelEnv(ParallelEnv):
         neighbours: int = NEIGHBOURS,
     ) -> None:
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
-            raise ValueError(f"k must be an integer >= 1 (the adversaries), got {k!r}")
+            raise BadInput(f"k must be an integer >= 1 (the adversaries), got {k!r}")
         if env_id not in ENV_CLASSES:
-            raise ValueError(f"env_id {env_id!r} is not supported; use one of {sorted(ENV_CLASSES)}")
+            raise BadInput(f"env_id {env_id!r} is not supported; use one of {sorted(ENV_CLASSES)}")
         if isinstance(levels, bool) or not isinstance(levels, int) or levels < 2:
-            raise ValueError(f"levels must be an integer >= 2, got {levels!r}")
+            raise BadInput(f"levels must be an integer >= 2, got {levels!r}")
         if not (math.isfinite(max_aggressiveness) and 0 < max_aggressiveness <= 6):
-            raise ValueError(f"max_aggressiveness must be in (0, 6] sigma, got {max_aggressiveness!r}")
+            raise BadInput(f"max_aggressiveness must be in (0, 6] sigma, got {max_aggressiveness!r}")
         if isinstance(neighbours, bool) or not isinstance(neighbours, int) or neighbours < 0:
-            raise ValueError(f"neighbours must be an integer >= 0, got {neighbours!r}")
+            raise BadInput(f"neighbours must be an integer >= 0, got {neighbours!r}")
         if reward_weights is None:
             reward_weights = RewardWeights()
         elif isinstance(reward_weights, Mapping):
