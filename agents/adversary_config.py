@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 from generators.errors import BadInput
 from tae_env.config import json_dict_arg
@@ -48,8 +48,6 @@ class AdversaryTrainConfig:
             raise BadInput(f"log_every must be an integer >= 0, got {self.log_every!r}")
         if not isinstance(self.config, dict):
             raise BadInput(f"config must be a dict of env config keys, got {type(self.config).__name__}")
-        from dataclasses import fields
-
         from tae_env.multi_agent import RewardWeights
 
         allowed = sorted(f.name for f in fields(RewardWeights))
