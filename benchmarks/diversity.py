@@ -42,6 +42,7 @@ import numpy as np
 from agents.rollouts import IDM_EGO, idm_ego_env, play_episode, run_tasks
 from benchmarks.report import command_main, header
 from generators.atomic_io import atomic_write_json
+from generators.errors import BadInput
 from generators.evaluation import DPGMM_THRESHOLDS, dpgmm_cluster_counts
 from tae_env.config import json_dict_arg
 
@@ -172,15 +173,15 @@ def _open_loop(name: str) -> dict | None:
 
 def run(args: argparse.Namespace, argv: list[str] | None = None, command: str | None = None) -> dict:
     if args.episodes < 1:
-        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+        raise BadInput(f"--episodes must be >= 1, got {args.episodes}")
     if args.windows < MIN_DPGMM_WINDOWS or args.dpgmm_repeats < 1:
-        raise ValueError(f"need --windows >= {MIN_DPGMM_WINDOWS} and --dpgmm-repeats >= 1")
+        raise BadInput(f"need --windows >= {MIN_DPGMM_WINDOWS} and --dpgmm-repeats >= 1")
     if args.stride_steps < 1 or args.warmup_s < 0:
-        raise ValueError(f"need --stride-steps >= 1 and --warmup-s >= 0, got {args.stride_steps}, {args.warmup_s}")
+        raise BadInput(f"need --stride-steps >= 1 and --warmup-s >= 0, got {args.stride_steps}, {args.warmup_s}")
     config = json_dict_arg(args.env_config)
     for key in ("idm_share", "policy_frequency", "ego_vehicle_type"):
         if key in config:
-            raise ValueError(f"--env-config may not set {key!r}: the benchmark sets it per traffic kind")
+            raise BadInput(f"--env-config may not set {key!r}: the benchmark sets it per traffic kind")
     kinds = traffic_kinds(args.sweep_offsets)
     seeds = [args.seed + i for i in range(args.episodes)]
     warmup = int(round(args.warmup_s / FRAME_S))

@@ -32,6 +32,7 @@ from agents.rollouts import IDM_EGO, idm_ego_env, play_episode, run_tasks
 from agents.statistics import bootstrap_interval, mean_interval, wilson_interval
 from benchmarks.report import command_main, header, publish
 from generators.atomic_io import atomic_write_json
+from generators.errors import BadInput
 from tae_env.config import json_dict_arg
 
 EVENTS = ("collision", "any_collision", "ttc_below_2s")
@@ -103,14 +104,19 @@ def estimate(reference: list[dict], proposal: list[dict], n: int, seed: int = 0)
 
 def run(args: argparse.Namespace, argv: list[str] | None = None, command: str | None = None) -> dict:
     if args.episodes < 2 or args.reference_episodes < args.episodes:
-        raise ValueError(
+        raise BadInput(
             f"need --episodes >= 2 and --reference-episodes >= --episodes, got {args.episodes} and "
             f"{args.reference_episodes}"
         )
     if args.shift <= 0.0:
-        raise ValueError(f"--shift must be > 0 (sigma toward aggressive), got {args.shift}")
+        raise BadInput(f"--shift must be > 0 (sigma toward aggressive), got {args.shift}")
     config = json_dict_arg(args.env_config)
-    tilted = "all" if args.tilted == "all" else int(args.tilted)
+    tilted = args.tilted
+    if tilted != "all":
+        try:
+            tilted = int(tilted)
+        except ValueError:
+            raise BadInput(f"--tilted {args.tilted!r}: expected 'all' or an integer k >= 0") from None
     t0 = time.perf_counter()
     ref_tasks = [(args.env, 0.0, args.seed + i, config, tilted) for i in range(args.reference_episodes)]
     is_tasks = [(args.env, args.shift, IS_SEED_BASE + args.seed + i, config, tilted) for i in range(args.episodes)]

@@ -28,6 +28,7 @@ import gymnasium as gym
 
 from benchmarks.report import header
 from generators.atomic_io import atomic_write_json
+from generators.errors import BadInput
 
 DEFAULT_ENV = "TAE-Stress-v0"
 DEFAULT_STEPS = 100_000
@@ -61,11 +62,11 @@ def _sampled_rss() -> int:
 
 
 def check_settings(steps: int, warmup_fraction: float) -> None:
-    """Raise ``ValueError`` naming the fix when the soak's settings cannot run."""
+    """Raise ``BadInput`` naming the fix when the soak's settings cannot run."""
     if steps < 1:
-        raise ValueError(f"steps must be at least 1, got {steps}; pass --steps N with N >= 1")
+        raise BadInput(f"steps must be at least 1, got {steps}; pass --steps N with N >= 1")
     if not 0.0 < warmup_fraction < 1.0:
-        raise ValueError(f"warmup fraction must lie in (0, 1), got {warmup_fraction}; pass e.g. --warmup-fraction 0.05")
+        raise BadInput(f"warmup fraction must lie in (0, 1), got {warmup_fraction}; pass e.g. --warmup-fraction 0.05")
 
 
 def soak(
@@ -206,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         check_settings(args.steps, args.warmup_fraction)
-    except ValueError as exc:
+    except BadInput as exc:
         parser.error(str(exc))
     return 0 if run(args, argv)["passed"] else 1
 

@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.sweep_config import DEFAULT_EPISODES, DEFAULT_OFFSETS, DEFAULT_OUT, SWITCH_NAME, Setting, SweepConfig
+from generators.errors import BadInput
 from tae_env.config import json_dict_arg
 
 __all__ = ["SweepConfig", "Setting", "run_sweep", "add_arguments", "config_from_args", "run", "main"]
@@ -231,7 +232,7 @@ def config_from_args(args: argparse.Namespace) -> SweepConfig:
         try:
             affected = int(affected)
         except ValueError:
-            raise ValueError(f"--switch-affected must be 'all' or an integer K >= 1, got {affected!r}") from None
+            raise BadInput(f"--switch-affected must be 'all' or an integer K >= 1, got {affected!r}") from None
     return SweepConfig(
         policy=args.policy,
         env=args.env,
@@ -274,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         run(args)
-    except ValueError as exc:
+    except BadInput as exc:
         print(f"sweep: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -8,6 +8,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from generators.errors import BadInput
+
 DEFAULT_OFFSETS = (-3.0, -2.0, -1.0, 0.0, 0.5, 1.0, 1.5)
 #: Episodes per setting of the default run (8 settings x 50 episodes fit in 10 minutes on 2 shared CPU cores).
 DEFAULT_EPISODES = 50
@@ -70,39 +72,39 @@ class SweepConfig:
         from tae_env import ENV_IDS
 
         if self.policy not in POLICY_NAMES and not Path(self.policy).is_file():
-            raise ValueError(
+            raise BadInput(
                 f"unknown policy {self.policy!r}; use one of {', '.join(POLICY_NAMES)} or the path of an existing "
                 "SB3 .zip model"
             )
         if self.env not in ENV_IDS:
-            raise ValueError(f"the sweep needs a TAE-Stress env ({', '.join(ENV_IDS)}), not {self.env!r}")
+            raise BadInput(f"the sweep needs a TAE-Stress env ({', '.join(ENV_IDS)}), not {self.env!r}")
         if isinstance(self.episodes, bool) or not isinstance(self.episodes, int) or self.episodes < 1:
-            raise ValueError(f"episodes must be an integer >= 1, got {self.episodes!r}")
+            raise BadInput(f"episodes must be an integer >= 1, got {self.episodes!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
+            raise BadInput(f"seed must be an integer >= 0, got {self.seed!r}")
         if not isinstance(self.env_config, dict):
-            raise ValueError(f"env_config must be a dict of env config keys, got {type(self.env_config).__name__}")
+            raise BadInput(f"env_config must be a dict of env config keys, got {type(self.env_config).__name__}")
         if "behavior" in self.env_config:
-            raise ValueError("the sweep sets the behavior program per setting: drop 'behavior' from the env config")
+            raise BadInput("the sweep sets the behavior program per setting: drop 'behavior' from the env config")
         from tae_env.config import validate_config
 
         validate_config(self.env_config, "merge" if "Merge" in self.env else "highway")
         offsets = tuple(self.offsets) if self.offsets is not None else ()
         if not offsets:
-            raise ValueError("offsets is empty: give at least one aggressiveness offset, e.g. --offsets -1 0 1")
+            raise BadInput("offsets is empty: give at least one aggressiveness offset, e.g. --offsets -1 0 1")
         clean = []
         for x in offsets:
             if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) or abs(x) > 6:
-                raise ValueError(f"offsets must be numbers in [-6, 6] (prior sigma), got {x!r}")
+                raise BadInput(f"offsets must be numbers in [-6, 6] (prior sigma), got {x!r}")
             clean.append(float(x) + 0.0)  # + 0.0 turns -0.0 into 0.0
         if len(set(clean)) != len(clean):
-            raise ValueError(f"offsets must be distinct, got {list(offsets)}")
+            raise BadInput(f"offsets must be distinct, got {list(offsets)}")
         object.__setattr__(self, "offsets", tuple(sorted({*clean, 0.0})))
         if self.switch_intention not in ("left", "right"):
-            raise ValueError(f"switch_intention must be 'left' or 'right', got {self.switch_intention!r}")
+            raise BadInput(f"switch_intention must be 'left' or 'right', got {self.switch_intention!r}")
         k = self.switch_affected
         if k != "all" and (isinstance(k, bool) or not isinstance(k, int) or k < 1):
-            raise ValueError(f"switch_affected must be 'all' or an integer k >= 1, got {k!r}")
+            raise BadInput(f"switch_affected must be 'all' or an integer k >= 1, got {k!r}")
 
     def settings(self) -> list[Setting]:
         """The settings in table order: the offsets ascending, then the intention switch."""

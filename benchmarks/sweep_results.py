@@ -17,6 +17,7 @@ from typing import Any
 from benchmarks.sweep_config import SweepConfig
 from generators import __version__
 from generators.atomic_io import atomic_write_bytes, json_safe, json_text
+from generators.errors import BadInput
 
 FORMAT = "tae-stress-sweep/1"
 #: Header fields that must match for a results file to be resumed (the machine may differ).
@@ -57,17 +58,17 @@ def read_results(path: str | os.PathLike) -> tuple[dict, list[dict], int | None]
     torn = end if end < len(data) else None
     lines = data[:end].split(b"\n")[:-1]
     if not lines:
-        raise ValueError(f"{path} has no header line: it is not a sweep results file; pass --overwrite to replace it")
+        raise BadInput(f"{path} has no header line: it is not a sweep results file; pass --overwrite to replace it")
     try:
         header = json.loads(lines[0])["header"]
     except (json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise ValueError(f"{path} is not a sweep results file; pass another --out / --results or --overwrite") from exc
+        raise BadInput(f"{path} is not a sweep results file; pass another --out / --results or --overwrite") from exc
     episodes = []
     for i, line in enumerate(lines[1:], start=2):
         try:
             episodes.append(json.loads(line))
         except json.JSONDecodeError as exc:
-            raise ValueError(f"{path} line {i} is corrupt; pass --overwrite to start the sweep again") from exc
+            raise BadInput(f"{path} line {i} is corrupt; pass --overwrite to start the sweep again") from exc
     return header, episodes, torn
 
 
@@ -94,7 +95,7 @@ def open_results(path: Path, header: dict, overwrite: bool = False) -> dict[tupl
     old, episodes, torn = read_results(path)
     diff = _header_diff(old, header)
     if diff:
-        raise ValueError(
+        raise BadInput(
             f"{path} holds a sweep with another config (differs in: {', '.join(diff)}); pass a different --out "
             "(or --results) path, or --overwrite to discard it"
         )

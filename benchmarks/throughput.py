@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.report import header, publish
+from generators.errors import BadInput
 
 TAE_ENV = "TAE-Stress-v0"
 HIGHWAY_ENV = "highway-v0"
@@ -139,14 +140,14 @@ def measure_throughput(
     line per round and env (default: stderr; ``None`` for silence).
     """
     if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
-        raise ValueError(f"--seconds {seconds!r}: expected seconds per round > 0")
+        raise BadInput(f"--seconds {seconds!r}: expected seconds per round > 0")
     if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
-        raise ValueError(f"--rounds {rounds!r}: expected an integer >= 1")
+        raise BadInput(f"--rounds {rounds!r}: expected an integer >= 1")
     counts = list(counts)
     if not counts or any(isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= 500 for n in counts):
-        raise ValueError(f"--counts {counts!r}: expected one or more vehicles counts, integers in [0, 500]")
+        raise BadInput(f"--counts {counts!r}: expected one or more vehicles counts, integers in [0, 500]")
     if len(set(counts)) != len(counts):
-        raise ValueError(f"--counts {counts!r}: repeated vehicles count")
+        raise BadInput(f"--counts {counts!r}: repeated vehicles count; give each count once")
     cases = env_cases(counts)
     runners = []
     try:
@@ -287,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         run(args, argv)
-    except ValueError as exc:
+    except BadInput as exc:
         print(f"throughput: error: {exc}", file=sys.stderr)
         return 2
     return 0
