@@ -15,7 +15,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
 from generators.atomic_io import atomic_path
-from generators.errors import BadInput
+from generators.errors import BadInput, user_input
 from generators.tae import TAE, TAEConfig
 
 CHECKPOINT_FORMAT = "tae-stress-tae"
@@ -71,7 +71,9 @@ def read_metadata(path: str | os.PathLike) -> dict:
 def load_checkpoint(path: str | os.PathLike) -> tuple[TAE, dict]:
     """Build the model a checkpoint describes and load its weights; returns (model in eval mode, metadata)."""
     meta = read_metadata(path)
-    model = TAE(TAEConfig.from_dict(meta["config"]))
+    with user_input():  # the config stored in the file, e.g. one with unknown keys
+        config = TAEConfig.from_dict(meta["config"])
+    model = TAE(config)
     try:
         with safe_open(str(path), framework="pt") as fh:
             tensors = {k: fh.get_tensor(k) for k in fh.keys()}  # noqa: SIM118 (safe_open has no __iter__)

@@ -11,6 +11,8 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
+from generators.errors import BadInput
+
 DEFAULT_CHECKPOINT = "data/tae_default.safetensors"
 
 
@@ -25,7 +27,7 @@ def checkpoint_identity(path: str | Path | None = None) -> dict[str, str]:
 
     path = Path(path or default_checkpoint_path())
     if not path.is_file():
-        raise ValueError(
+        raise BadInput(
             f"checkpoint {str(path)!r} does not exist; pass an existing .safetensors file, or None for the bundled one"
         )
     return {"path": str(path), "sha256": file_sha256(path)}

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
+from generators.errors import BadInput
 from tae_env.config import KINEMATIC_FEATURES
 from tae_env.traffic import TrafficState
 
@@ -43,17 +44,17 @@ class FastKinematics:
     def __init__(self, config: Mapping[str, Any], lanes_count: int, lane_width: float = 4.0) -> None:
         unknown = sorted(set(config) - set(_OPTIONS))
         if unknown:
-            raise ValueError(f"unsupported Kinematics observation options {unknown}; allowed: {sorted(_OPTIONS)}")
+            raise BadInput(f"unsupported Kinematics observation options {unknown}; allowed: {sorted(_OPTIONS)}")
         self.features = list(config.get("features", ["presence", "x", "y", "vx", "vy"]))
         bad = [f for f in self.features if f not in KINEMATIC_FEATURES]
         if bad:
-            raise ValueError(f"unsupported Kinematics features {bad}; allowed: {list(KINEMATIC_FEATURES)}")
+            raise BadInput(f"unsupported Kinematics features {bad}; allowed: {list(KINEMATIC_FEATURES)}")
         self.count = int(config.get("vehicles_count", 5))
         if self.count < 1:
-            raise ValueError(f"observation vehicles_count must be >= 1, got {self.count}")
+            raise BadInput(f"observation vehicles_count must be >= 1, got {self.count}")
         self.absolute = bool(config.get("absolute", False))
         if config.get("order", "sorted") != "sorted":
-            raise ValueError(f"observation order {config.get('order')!r} is not supported; use 'sorted'")
+            raise BadInput(f"observation order {config.get('order')!r} is not supported; use 'sorted'")
         self.normalize = bool(config.get("normalize", True))
         self.clip = bool(config.get("clip", True))
         self.see_behind = bool(config.get("see_behind", False))
@@ -66,7 +67,7 @@ class FastKinematics:
         rng.update({k: list(v) for k, v in dict(config.get("features_range") or {}).items()})
         self.range = rng
         if not (self.normalize and self.clip):
-            raise ValueError("the Kinematics observation needs normalize=True and clip=True for a bounded Box space")
+            raise BadInput("the Kinematics observation needs normalize=True and clip=True for a bounded Box space")
 
     def space(self) -> spaces.Box:
         """Box(-1, 1, (vehicles_count, features)) float32."""

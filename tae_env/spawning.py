@@ -11,6 +11,7 @@ import numpy as np
 from highway_env import utils
 from highway_env.vehicle.kinematics import Vehicle
 
+from generators.errors import BadInput
 from tae_env import traffic
 from tae_env.metrics import EpisodeMetrics
 from tae_env.road_geometry import LaneTable
@@ -130,7 +131,7 @@ def spawn_scene(
             x += gap[m]
     spawned = np.isfinite(xs)
     if not spawned[0]:
-        raise ValueError("the ego does not fit on the road; lower vehicles_count or vehicles_density")
+        raise BadInput("the ego does not fit on the road; lower vehicles_count or vehicles_density")
     if scenario == "highway":
         xs -= np.nanmin(xs) - 10.0
     rows = np.concatenate([[0], np.flatnonzero(spawned[1:]) + 1])
@@ -192,7 +193,7 @@ def make_ego(action_type, road, s: TrafficState, ego_vehicle_type: str | None):
         try:
             ego = utils.class_from_path(ego_vehicle_type).create_from(ego)
         except (ImportError, AttributeError, ValueError) as exc:
-            raise ValueError(
+            raise BadInput(
                 f"config['ego_vehicle_type'] = {ego_vehicle_type!r} is not a highway-env vehicle class "
                 f"path ({exc}); e.g. 'highway_env.vehicle.behavior.IDMVehicle'"
             ) from exc

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from generators.cpu_inference import CpuTAE, crop_and_windows, lane_windows
+from generators.errors import BadInput
 from generators.lane_graph import from_highway_network
 from generators.tae import TAE, encode_lane_graph, scene_context
 
@@ -115,7 +116,7 @@ def load_model(checkpoint: str | Path | None) -> tuple[TAE, dict]:
     if key not in _MODELS:
         model, meta = load(key)
         if model.vanilla:
-            raise ValueError(
+            raise BadInput(
                 f"checkpoint {key} is a vanilla AAE without behavior latents; TAE-Stress needs a TAE checkpoint "
                 "(train one with `tae-stress train-generator --variant tae`)"
             )
