@@ -3,7 +3,7 @@
 Building the top-level parser imports no subcommand's module: each subcommand's arguments are added by its builder
 (``"module:function"`` or a function here) only when that subcommand is parsed or its ``--help`` is asked, so
 ``tae-stress --help`` loads neither torch nor stable-baselines3. Bad input (:class:`generators.errors.BadInput`) exits
-with status 2 and its message; any other exception shows its traceback (but see :data:`PLAIN_VALUE_ERROR_COMMANDS`).
+with status 2 and its message; any other exception shows its traceback.
 """
 
 from __future__ import annotations
@@ -364,29 +364,13 @@ def all_parsers() -> dict[str, argparse.ArgumentParser]:
     return found
 
 
-#: Subcommands that reach modules still reporting bad input as a plain ``ValueError`` (generators.real_data,
-#: tae_env.demo, agents.evaluation, agents.training, agents.adversary, benchmarks): there every ``ValueError`` exits 2
-#: without a traceback, as before :class:`~generators.errors.BadInput`, until those modules raise it.
-PLAIN_VALUE_ERROR_COMMANDS = frozenset(
-    {"data import", "eval-generator", "eval-agent", "demo", "sweep", "bench", "train-agent", "train-adversary"}
-)
-
-
-def command_path(args: argparse.Namespace) -> str:
-    """The subcommand ``args`` were parsed for, e.g. ``"data synth"`` or ``"sweep"``."""
-    nested = getattr(args, f"{args.command.replace('-', '_')}_command", None)
-    return f"{args.command} {nested}" if nested else args.command
-
-
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``tae-stress`` console script: 2 for bad input (message only), 130 when interrupted; any
     other exception propagates with its traceback."""
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ValueError as exc:
-        if not isinstance(exc, BadInput) and not {args.command, command_path(args)} & PLAIN_VALUE_ERROR_COMMANDS:
-            raise
+    except BadInput as exc:
         print(f"tae-stress: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

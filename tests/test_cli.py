@@ -194,3 +194,56 @@ def test_internal_error_prints_a_traceback(tmp_path):
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 1 and "Traceback" in out.stderr and "an internal bug" in out.stderr
+
+
+#: A bad flag value of a subcommand and (a part of) the message it exits 2 with, before any work is done.
+BAD_FLAGS = {
+    "sweep": (["sweep", "--switch-affected", "some"], "--switch-affected must be 'all' or an integer K >= 1"),
+    "eval-agent": (["eval-agent", "--policy", "idm", "--episodes", "1", "--workers", "0"], "workers must be"),
+    "data import": (["data", "import", "--format", "ngsim", "{tmp}/missing.csv", "--out", "{tmp}/d"], "does not exist"),
+    "demo": (["demo", "--affected", "some"], "--affected 'some': expected 'all' or an integer k >= 0"),
+    "bench throughput": (["bench", "throughput", "--rounds", "0"], "--rounds 0: expected an integer >= 1"),
+    "train-adversary": (
+        ["train-adversary", "--out", "{tmp}/adv", "--reward-weights", '{"bravery": 1}'],
+        "unknown reward weights ['bravery']",
+    ),
+    "train-agent": (["train-agent", "--out", "{tmp}/file.txt", "--timesteps", "8"], "is a file; give a directory"),
+}
+
+
+@pytest.mark.parametrize("command", sorted(BAD_FLAGS))
+def test_a_bad_flag_value_exits_2_with_its_message(command, tmp_path, capsys):
+    argv, message = BAD_FLAGS[command]
+    (tmp_path / "file.txt").write_text("not a run directory")
+    assert main([a.replace("{tmp}", str(tmp_path)) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("tae-stress: error: ") and message in err
+    assert "Traceback" not in err
+
+
+#: A subcommand, its (valid) arguments and the module function it calls, which is made to fail with a bug.
+INTERNAL_ERRORS = {
+    "sweep": (["sweep", "--out", "{tmp}/sweep"], "benchmarks.sweep", "run_sweep"),
+    "eval-agent": (["eval-agent", "--policy", "idm", "--episodes", "1"], "agents.evaluation", "evaluate"),
+    "data import": (
+        ["data", "import", "--format", "ngsim", "{tmp}/missing.csv", "--out", "{tmp}/d"],
+        "generators.real_data",
+        "import_dataset",
+    ),
+    "demo": (["demo"], "tae_env.demo", "run_demo"),
+    "bench throughput": (["bench", "throughput", "--rounds", "1"], "benchmarks.throughput", "measure_throughput"),
+}
+
+
+@pytest.mark.parametrize("command", sorted(INTERNAL_ERRORS))
+def test_an_internal_value_error_propagates(command, tmp_path, monkeypatch):
+    import importlib
+
+    argv, module, function = INTERNAL_ERRORS[command]
+
+    def broken(*args, **kwargs):
+        raise ValueError("an internal bug")
+
+    monkeypatch.setattr(importlib.import_module(module), function, broken)
+    with pytest.raises(ValueError, match="an internal bug"):
+        main([a.replace("{tmp}", str(tmp_path)) for a in argv])
