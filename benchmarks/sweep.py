@@ -37,9 +37,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from benchmarks.sweep_config import DEFAULT_EPISODES, DEFAULT_OFFSETS, DEFAULT_OUT, SWITCH_NAME, Setting, SweepConfig
+from benchmarks.sweep_config import DEFAULT_OUT, SWITCH_NAME, Setting, SweepConfig
 from generators.errors import BadInput
-from tae_env.config import json_dict_arg
+from generators.field_options import add_options, option_values
 
 __all__ = ["SweepConfig", "Setting", "run_sweep", "add_arguments", "config_from_args", "run", "main"]
 
@@ -173,39 +173,7 @@ def run_sweep(
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options (shared by ``python -m benchmarks.sweep`` and ``tae-stress sweep``)."""
-    parser.add_argument(
-        "--policy", default="idm", help="ego: idm, keep-lane, behavior-aware, or the path of an SB3 .zip (default idm)"
-    )
-    parser.add_argument("--env", default="TAE-Stress-v0", help="TAE-Stress-v0 or TAE-Stress-Merge-v0")
-    parser.add_argument("--env-config", default=None, help="extra env config as JSON, e.g. '{\"vehicles_count\": 30}'")
-    parser.add_argument(
-        "--episodes",
-        type=int,
-        default=DEFAULT_EPISODES,
-        help=f"episodes per setting, the same seeds for every setting (default {DEFAULT_EPISODES})",
-    )
-    parser.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
-    parser.add_argument(
-        "--offsets",
-        type=float,
-        nargs="*",
-        default=list(DEFAULT_OFFSETS),
-        help="aggressiveness offsets in prior sigma, + = bolder (default -3 -2 -1 0 0.5 1 1.5; 0 is always run)",
-    )
-    parser.add_argument(
-        "--no-intention-switch", action="store_true", help="drop the intention-switch setting (forced lane changes)"
-    )
-    parser.add_argument(
-        "--switch-intention",
-        choices=["left", "right"],
-        default="left",
-        help="lane change forced by the intention switch (default left)",
-    )
-    parser.add_argument(
-        "--switch-affected",
-        default="all",
-        help="'all' TAE vehicles or K: the K nearest the ego get the forced lane change (default all)",
-    )
+    add_options(parser, SweepConfig)
     parser.add_argument("--out", default=DEFAULT_OUT, help=f"output directory (default {DEFAULT_OUT})")
     parser.add_argument("--results", default=None, help="results file (default OUT/sweep.jsonl)")
     parser.add_argument("--overwrite", action="store_true", help="discard an existing results file and start again")
@@ -226,24 +194,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> SweepConfig:
-    env_config = json_dict_arg(args.env_config)
-    affected: Any = args.switch_affected
-    if affected != "all":
-        try:
-            affected = int(affected)
-        except ValueError:
-            raise BadInput(f"--switch-affected must be 'all' or an integer K >= 1, got {affected!r}") from None
-    return SweepConfig(
-        policy=args.policy,
-        env=args.env,
-        env_config=env_config,
-        episodes=args.episodes,
-        seed=args.seed,
-        offsets=tuple(args.offsets),
-        intention_switch=not args.no_intention_switch,
-        switch_intention=args.switch_intention,
-        switch_affected=affected,
-    )
+    """The :class:`SweepConfig` of parsed sweep arguments."""
+    return SweepConfig(**option_values(args, SweepConfig))
 
 
 def run(args: argparse.Namespace, command: str | None = None) -> dict[str, Any]:

@@ -9,12 +9,23 @@ from pathlib import Path
 from typing import Any
 
 from generators.errors import BadInput
+from tae_env.config import json_dict_arg
 
 DEFAULT_OFFSETS = (-3.0, -2.0, -1.0, 0.0, 0.5, 1.0, 1.5)
 #: Episodes per setting of the default run (8 settings x 50 episodes fit in 10 minutes on 2 shared CPU cores).
 DEFAULT_EPISODES = 50
 DEFAULT_OUT = "sweep-results"
 SWITCH_NAME = "intention switch"
+
+
+def parse_affected(text: str, flag: str = "--switch-affected") -> Any:
+    """``"all"`` or the integer K of an option's text; anything else raises ``BadInput`` naming ``flag``."""
+    if text == "all":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise BadInput(f"{flag} must be 'all' or an integer K >= 1, got {text!r}") from None
 
 
 def _offset_name(offset: float) -> str:
@@ -57,15 +68,47 @@ class SweepConfig:
         switch_affected: ``"all"`` TAE vehicles or the k nearest the ego.
     """
 
-    policy: str = "idm"
-    env: str = "TAE-Stress-v0"
-    env_config: dict = field(default_factory=dict)
-    episodes: int = DEFAULT_EPISODES
-    seed: int = 0
-    offsets: tuple[float, ...] = DEFAULT_OFFSETS
-    intention_switch: bool = True
-    switch_intention: str = "left"
-    switch_affected: Any = "all"
+    policy: str = field(
+        default="idm",
+        metadata={"help": "ego: idm, keep-lane, behavior-aware, or the path of an SB3 .zip (default idm)"},
+    )
+    env: str = field(default="TAE-Stress-v0", metadata={"help": "TAE-Stress-v0 or TAE-Stress-Merge-v0"})
+    env_config: dict = field(
+        default_factory=dict,
+        metadata={"help": "extra env config as JSON, e.g. '{\"vehicles_count\": 30}'", "parse": json_dict_arg},
+    )
+    episodes: int = field(
+        default=DEFAULT_EPISODES,
+        metadata={"help": f"episodes per setting, the same seeds for every setting (default {DEFAULT_EPISODES})"},
+    )
+    seed: int = field(default=0, metadata={"help": "first seed (default 0)"})
+    offsets: tuple[float, ...] = field(
+        default=DEFAULT_OFFSETS,
+        metadata={
+            "help": "aggressiveness offsets in prior sigma, + = bolder (default -3 -2 -1 0 0.5 1 1.5; 0 is always run)",
+            "type": float,
+            "nargs": "*",
+        },
+    )
+    intention_switch: bool = field(
+        default=True,
+        metadata={
+            "help": "drop the intention-switch setting (forced lane changes)",
+            "flag": "--no-intention-switch",
+            "action": "store_false",
+        },
+    )
+    switch_intention: str = field(
+        default="left",
+        metadata={"help": "lane change forced by the intention switch (default left)", "choices": ("left", "right")},
+    )
+    switch_affected: Any = field(
+        default="all",
+        metadata={
+            "help": "'all' TAE vehicles or K: the K nearest the ego get the forced lane change (default all)",
+            "parse": parse_affected,
+        },
+    )
 
     def __post_init__(self) -> None:
         from agents.policies import POLICY_NAMES
