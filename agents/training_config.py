@@ -1,5 +1,6 @@
-"""The ``train-agent`` run: its settings (:class:`TrainAgentConfig`, checked on construction), the algorithms'
-hyperparameters and the command-line options (:func:`add_arguments`), without importing stable-baselines3.
+"""The ``train-agent`` run: its settings (:class:`TrainAgentConfig`, checked on construction; each field that is a
+command-line option declares it), the algorithms' hyperparameters and :func:`add_arguments`, without importing
+stable-baselines3.
 
 Training itself is :mod:`agents.training`.
 """
@@ -9,6 +10,7 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -20,6 +22,7 @@ import numpy as np
 
 import tae_env
 from generators.errors import BadInput
+from generators.field_options import add_options, option_fields, option_flag, option_values
 from tae_env.config import BEHAVIOR_PROGRAMS, json_dict_arg, validate_config
 
 ALGOS = ("ppo", "dqn")
@@ -73,26 +76,6 @@ RUN_FIELDS = (
     "curriculum",
     "config",
 )
-#: The command-line flag of each config field (for messages).
-FLAGS = {
-    "algo": "--algo",
-    "env_id": "--env",
-    "behavior": "--behavior",
-    "offset": "--offset",
-    "vehicles": "--vehicles",
-    "timesteps": "--timesteps",
-    "n_envs": "--n-envs",
-    "seed": "--seed",
-    "out": "--out",
-    "eval_freq": "--eval-freq",
-    "eval_episodes": "--eval-episodes",
-    "checkpoint_freq": "--checkpoint-freq",
-    "curriculum": "--curriculum",
-    "resume": "--resume",
-    "quiet": "--quiet",
-    "device": "--device",
-    "config": "--env-config",
-}
 
 
 def _bad(name: str, value: Any, allowed: str) -> BadInput:
@@ -137,23 +120,96 @@ class TrainAgentConfig:
     progress output. ``device``: torch device of the model. ``config``: env config merged over the defaults.
     """
 
-    out: str
-    algo: str = "ppo"
-    env_id: str = "TAE-Stress-v0"
-    behavior: str | None = None
-    offset: float | None = None
-    vehicles: int | None = None
-    timesteps: int = 100_000
-    n_envs: int = 1
-    seed: int = 0
-    eval_freq: int = 10_000
-    eval_episodes: int = 10
-    checkpoint_freq: int = 10_000
-    curriculum: bool = False
-    resume: bool = False
-    quiet: bool = False
-    device: str = "cpu"
-    config: dict[str, Any] = field(default_factory=dict)
+    out: str = field(
+        metadata={"help": "run directory (new or empty; or the run to continue with --resume)", "metavar": "DIR"}
+    )
+    algo: str = field(default="ppo", metadata={"help": "learning algorithm (default ppo)", "choices": ALGOS})
+    env_id: str = field(
+        default="TAE-Stress-v0",
+        metadata={
+            "help": "env id: TAE-Stress-v0, TAE-Stress-Merge-v0, or a highway-env id such as highway-fast-v0 "
+            "(IDM traffic, the baseline) (default TAE-Stress-v0)",
+            "flag": "--env",
+        },
+    )
+    behavior: str | None = field(
+        default=None,
+        metadata={
+            "help": "TAE-Stress only: behavior program of the background vehicles: sample (prior draws), encode "
+            "(TAE's most likely values), sweep (encoded plus --offset), fixed (explicit values: give "
+            '{"behavior": {"values": [...]}} in --env-config) '
+            "(default: the env's, sample)",
+            "choices": BEHAVIOR_PROGRAMS,
+        },
+    )
+    offset: float | None = field(
+        default=None,
+        metadata={"help": "sweep only: aggressiveness offset in prior sigma (+ = bolder)", "metavar": "SIGMA"},
+    )
+    vehicles: int | None = field(
+        default=None, metadata={"help": "background vehicles (default: the env's)", "metavar": "N"}
+    )
+    timesteps: int = field(
+        default=100_000,
+        metadata={"help": "total env steps of the run, also with --resume (default 1e5)", "metavar": "N"},
+    )
+    n_envs: int = field(
+        default=1,
+        metadata={
+            "help": "parallel sub-envs: 1 = in process, K > 1 = K worker processes (default 1)",
+            "metavar": "K",
+        },
+    )
+    seed: int = field(
+        default=0, metadata={"help": "root seed of the model, sub-envs and curriculum (default 0)", "metavar": "S"}
+    )
+    eval_freq: int = field(
+        default=10_000,
+        metadata={
+            "help": "env steps between evaluations, plus one at the end; 0 = no evaluation (default 10000)",
+            "metavar": "N",
+        },
+    )
+    eval_episodes: int = field(
+        default=10,
+        metadata={
+            "help": "episodes per evaluation, always the same held-out seeds 10000+i (default 10)",
+            "metavar": "N",
+        },
+    )
+    checkpoint_freq: int = field(
+        default=10_000,
+        metadata={
+            "help": "env steps between checkpoints in OUT/checkpoints (DQN: with its replay buffer); 0 = only the "
+            "final one (default 10000)",
+            "metavar": "N",
+        },
+    )
+    curriculum: bool = field(
+        default=False,
+        metadata={
+            "help": "TAE-Stress with behavior sample or sweep: each training episode's aggressiveness offset is "
+            "drawn from U(0, m) sigma and applied as a sweep (TAE's encoded aggressiveness plus the offset), m "
+            "growing linearly from 0 to 1.5 over the run; evaluation episodes keep --behavior"
+        },
+    )
+    resume: bool = field(
+        default=False,
+        metadata={
+            "help": "continue the run in --out from its newest checkpoint up to --timesteps (same settings required)"
+        },
+    )
+    quiet: bool = field(default=False, metadata={"help": "no progress bar or evaluation messages"})
+    device: str = field(default="cpu", metadata={"help": "torch device of the model (default cpu)", "choices": DEVICES})
+    config: dict[str, Any] = field(
+        default_factory=dict,
+        metadata={
+            "help": "env config merged over the defaults: a JSON dict or a .json file, e.g. '{\"duration\": 20}'",
+            "flag": "--env-config",
+            "metavar": "JSON",
+            "parse": functools.partial(json_dict_arg, files=True),
+        },
+    )
 
     def __post_init__(self) -> None:
         if not isinstance(self.out, (str, os.PathLike)) or not str(self.out):
@@ -265,6 +321,31 @@ class TrainAgentConfig:
         return _json_normal(dataclasses.asdict(self))
 
 
+#: The command-line flag of each config field (for messages), in field order.
+FLAGS = {f.name: option_flag(f) for f in option_fields(TrainAgentConfig)}
+
+#: The order of the ``train-agent`` options in its ``--help``.
+OPTION_ORDER = (
+    "algo",
+    "env_id",
+    "behavior",
+    "offset",
+    "vehicles",
+    "timesteps",
+    "n_envs",
+    "seed",
+    "out",
+    "eval_freq",
+    "eval_episodes",
+    "checkpoint_freq",
+    "curriculum",
+    "config",
+    "device",
+    "resume",
+    "quiet",
+)
+
+
 def _scenario(env_id: str) -> str:
     """``highway`` or ``merge``: the scenario of a TAE-Stress id."""
     from gymnasium.envs.registration import load_env_creator
@@ -283,113 +364,10 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "OUT/train_config.json and, if tensorboard is installed, OUT/tb. Continue an interrupted or finished "
         "run with --resume and a larger --timesteps."
     )
-    p.add_argument("--algo", choices=ALGOS, default="ppo", help="learning algorithm (default ppo)")
-    p.add_argument(
-        "--env",
-        default="TAE-Stress-v0",
-        help="env id: TAE-Stress-v0, TAE-Stress-Merge-v0, or a highway-env id such as highway-fast-v0 "
-        "(IDM traffic, the baseline) (default TAE-Stress-v0)",
-    )
-    p.add_argument(
-        "--behavior",
-        choices=BEHAVIOR_PROGRAMS,
-        default=None,
-        help="TAE-Stress only: behavior program of the background vehicles: sample (prior draws), encode (TAE's "
-        "most likely values), sweep (encoded plus --offset), fixed (explicit values: give "
-        '{"behavior": {"values": [...]}} in --env-config) '
-        "(default: the env's, sample)",
-    )
-    p.add_argument(
-        "--offset",
-        type=float,
-        default=None,
-        metavar="SIGMA",
-        help="sweep only: aggressiveness offset in prior sigma (+ = bolder)",
-    )
-    p.add_argument("--vehicles", type=int, default=None, metavar="N", help="background vehicles (default: the env's)")
-    p.add_argument(
-        "--timesteps",
-        type=int,
-        default=100_000,
-        metavar="N",
-        help="total env steps of the run, also with --resume (default 1e5)",
-    )
-    p.add_argument(
-        "--n-envs",
-        type=int,
-        default=1,
-        metavar="K",
-        help="parallel sub-envs: 1 = in process, K > 1 = K worker processes (default 1)",
-    )
-    p.add_argument(
-        "--seed", type=int, default=0, metavar="S", help="root seed of the model, sub-envs and curriculum (default 0)"
-    )
-    p.add_argument(
-        "--out", required=True, metavar="DIR", help="run directory (new or empty; or the run to continue with --resume)"
-    )
-    p.add_argument(
-        "--eval-freq",
-        type=int,
-        default=10_000,
-        metavar="N",
-        help="env steps between evaluations, plus one at the end; 0 = no evaluation (default 10000)",
-    )
-    p.add_argument(
-        "--eval-episodes",
-        type=int,
-        default=10,
-        metavar="N",
-        help="episodes per evaluation, always the same held-out seeds 10000+i (default 10)",
-    )
-    p.add_argument(
-        "--checkpoint-freq",
-        type=int,
-        default=10_000,
-        metavar="N",
-        help="env steps between checkpoints in OUT/checkpoints (DQN: with its replay buffer); 0 = only the "
-        "final one (default 10000)",
-    )
-    p.add_argument(
-        "--curriculum",
-        action="store_true",
-        help="TAE-Stress with behavior sample or sweep: each training episode's aggressiveness offset is drawn "
-        "from U(0, m) sigma and applied as a sweep (TAE's encoded aggressiveness plus the offset), m growing "
-        "linearly from 0 to 1.5 over the run; evaluation episodes keep --behavior",
-    )
-    p.add_argument(
-        "--env-config",
-        default=None,
-        metavar="JSON",
-        help="env config merged over the defaults: a JSON dict or a .json file, e.g. '{\"duration\": 20}'",
-    )
-    p.add_argument("--device", choices=DEVICES, default="cpu", help="torch device of the model (default cpu)")
-    p.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue the run in --out from its newest checkpoint up to --timesteps (same settings required)",
-    )
-    p.add_argument("--quiet", action="store_true", help="no progress bar or evaluation messages")
+    add_options(p, TrainAgentConfig, OPTION_ORDER)
     return p
 
 
 def config_from_args(args: argparse.Namespace) -> TrainAgentConfig:
     """The :class:`TrainAgentConfig` of parsed ``train-agent`` arguments."""
-    return TrainAgentConfig(
-        out=args.out,
-        algo=args.algo,
-        env_id=args.env,
-        behavior=args.behavior,
-        offset=args.offset,
-        vehicles=args.vehicles,
-        timesteps=args.timesteps,
-        n_envs=args.n_envs,
-        seed=args.seed,
-        eval_freq=args.eval_freq,
-        eval_episodes=args.eval_episodes,
-        checkpoint_freq=args.checkpoint_freq,
-        curriculum=args.curriculum,
-        resume=args.resume,
-        quiet=args.quiet,
-        device=args.device,
-        config=json_dict_arg(args.env_config, files=True),
-    )
+    return TrainAgentConfig(**option_values(args, TrainAgentConfig))

@@ -40,3 +40,44 @@ def test_sweep_switch_affected_rejects_text_naming_the_flag():
 
     with pytest.raises(BadInput, match="--switch-affected must be 'all' or an integer"):
         config_from_args(_parse(add_arguments, ["--switch-affected", "some"]))
+
+
+def test_train_agent_options_parse_to_the_config_built_by_hand(tmp_path):
+    from agents.training_config import FLAGS, TrainAgentConfig, add_arguments, config_from_args
+
+    env_config = tmp_path / "env.json"
+    env_config.write_text('{"duration": 20}')
+    argv = [
+        *("--algo", "dqn", "--env", "TAE-Stress-Merge-v0", "--behavior", "sweep", "--offset", "0.5"),
+        *("--vehicles", "12", "--timesteps", "500", "--n-envs", "2", "--seed", "4", "--out", str(tmp_path / "run")),
+        *("--eval-freq", "100", "--eval-episodes", "3", "--checkpoint-freq", "0", "--curriculum"),
+        *("--env-config", str(env_config), "--device", "auto", "--resume", "--quiet"),
+    ]
+    assert config_from_args(_parse(add_arguments, argv)) == TrainAgentConfig(
+        out=str(tmp_path / "run"),
+        algo="dqn",
+        env_id="TAE-Stress-Merge-v0",
+        behavior="sweep",
+        offset=0.5,
+        vehicles=12,
+        timesteps=500,
+        n_envs=2,
+        seed=4,
+        eval_freq=100,
+        eval_episodes=3,
+        checkpoint_freq=0,
+        curriculum=True,
+        resume=True,
+        quiet=True,
+        device="auto",
+        config={"duration": 20},
+    )
+    assert config_from_args(_parse(add_arguments, ["--out", "r"])) == TrainAgentConfig(out="r")
+    assert (FLAGS["env_id"], FLAGS["config"], FLAGS["n_envs"]) == ("--env", "--env-config", "--n-envs")
+
+
+def test_train_agent_requires_out():
+    from agents.training_config import add_arguments
+
+    with pytest.raises(SystemExit):
+        _parse(add_arguments, [])
