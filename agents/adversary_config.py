@@ -1,5 +1,5 @@
-"""The ``train-adversary`` run: its settings (:class:`AdversaryTrainConfig`) and command-line options
-(:func:`add_arguments`), without importing stable-baselines3. Training itself is :mod:`agents.adversary`."""
+"""The ``train-adversary`` run: its settings (:class:`AdversaryTrainConfig`, whose fields declare the command-line
+options) and :func:`add_arguments`, without importing stable-baselines3. Training itself is :mod:`agents.adversary`."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import argparse
 from dataclasses import dataclass, field, fields
 
 from generators.errors import BadInput
+from generators.field_options import add_options, option_values
 from tae_env.config import json_dict_arg
 
 
@@ -26,18 +27,38 @@ class AdversaryTrainConfig:
         log_every: timesteps between progress lines (0 = none).
     """
 
-    out: str
-    ego: str = "idm"
-    timesteps: int = 20_000
-    k: int = 3
-    seed: int = 0
-    n_envs: int = 1
-    n_steps: int = 128
-    env_id: str = "TAE-Stress-v0"
-    config: dict = field(default_factory=dict)
-    reward_weights: dict = field(default_factory=dict)
-    log_every: int = 2000
-    quiet: bool = False
+    out: str = field(metadata={"help": "run directory (new, or without model.zip)", "metavar": "DIR"})
+    ego: str = field(default="idm", metadata={"help": "ego under test: idm, keep-lane, behavior-aware or an SB3 .zip"})
+    timesteps: int = field(default=20_000, metadata={"help": "agent-slot steps (default 20000)", "metavar": "N"})
+    k: int = field(default=3, metadata={"help": "adversaries: the K TAE vehicles nearest the ego", "metavar": "K"})
+    seed: int = field(default=0, metadata={"help": "seed of the model and the envs (default 0)", "metavar": "S"})
+    n_envs: int = field(default=1, metadata={"help": "envs stepped in process (default 1)", "metavar": "E"})
+    n_steps: int = field(default=128, metadata={"help": "PPO rollout steps per slot (default 128)", "metavar": "T"})
+    env_id: str = field(
+        default="TAE-Stress-v0",
+        metadata={"help": "underlying env: TAE-Stress-v0 or TAE-Stress-Merge-v0 (default v0)", "flag": "--env"},
+    )
+    config: dict = field(
+        default_factory=dict,
+        metadata={
+            "help": "env config as JSON, e.g. '{\"vehicles_count\": 20}'",
+            "flag": "--env-config",
+            "metavar": "JSON",
+            "parse": json_dict_arg,
+        },
+    )
+    reward_weights: dict = field(
+        default_factory=dict,
+        metadata={
+            "help": "other reward weights as JSON, keys among ego_at_fault, near_miss, adversary_at_fault, "
+            "background_collision, offroad, proximity (a dense shaping term, 0 by default), e.g. "
+            "'{\"proximity\": 0.05}'",
+            "metavar": "JSON",
+            "parse": json_dict_arg,
+        },
+    )
+    log_every: int = field(default=2000, metadata={"help": "timesteps between progress lines", "metavar": "N"})
+    quiet: bool = field(default=False, metadata={"help": "no progress lines"})
 
     def __post_init__(self) -> None:
         for name in ("timesteps", "k", "n_envs", "n_steps"):
@@ -71,52 +92,21 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "background collisions, off-road, and a realism cost (negative log prior density of the chosen latents). "
         "Writes OUT/model.zip and OUT/adversary_config.json; prints progress lines."
     )
-    p.add_argument("--ego", default="idm", help="ego under test: idm, keep-lane, behavior-aware or an SB3 .zip")
-    p.add_argument("--timesteps", type=int, default=20_000, metavar="N", help="agent-slot steps (default 20000)")
-    p.add_argument("--k", type=int, default=3, metavar="K", help="adversaries: the K TAE vehicles nearest the ego")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the model and the envs (default 0)")
-    p.add_argument("--out", required=True, metavar="DIR", help="run directory (new, or without model.zip)")
-    p.add_argument("--n-envs", type=int, default=1, metavar="E", help="envs stepped in process (default 1)")
-    p.add_argument("--n-steps", type=int, default=128, metavar="T", help="PPO rollout steps per slot (default 128)")
-    p.add_argument(
-        "--env", default="TAE-Stress-v0", help="underlying env: TAE-Stress-v0 or TAE-Stress-Merge-v0 (default v0)"
-    )
-    p.add_argument(
-        "--env-config", default=None, metavar="JSON", help="env config as JSON, e.g. '{\"vehicles_count\": 20}'"
-    )
+    add_options(p, AdversaryTrainConfig, ("ego", "timesteps", "k", "seed", "out", "n_envs", "n_steps", "env_id"))
+    add_options(p, AdversaryTrainConfig, ("config",))
     p.add_argument(
         "--realism-weight",
         type=float,
         default=defaults.realism,
         help=f"weight of the realism cost per step (default {defaults.realism})",
     )
-    p.add_argument(
-        "--reward-weights",
-        default=None,
-        metavar="JSON",
-        help="other reward weights as JSON, keys among ego_at_fault, near_miss, adversary_at_fault, "
-        "background_collision, offroad, proximity (a dense shaping term, 0 by default), e.g. '{\"proximity\": 0.05}'",
-    )
-    p.add_argument("--log-every", type=int, default=2000, metavar="N", help="timesteps between progress lines")
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    add_options(p, AdversaryTrainConfig, ("reward_weights", "log_every", "quiet"))
     return p
 
 
 def config_from_args(args: argparse.Namespace) -> AdversaryTrainConfig:
-    """The :class:`AdversaryTrainConfig` of parsed ``train-adversary`` arguments."""
-    weights = json_dict_arg(args.reward_weights, "--reward-weights")
-    weights["realism"] = args.realism_weight
-    return AdversaryTrainConfig(
-        out=args.out,
-        ego=args.ego,
-        timesteps=args.timesteps,
-        k=args.k,
-        seed=args.seed,
-        n_envs=args.n_envs,
-        n_steps=args.n_steps,
-        env_id=args.env,
-        config=json_dict_arg(args.env_config, "--env-config"),
-        reward_weights=weights,
-        log_every=args.log_every,
-        quiet=args.quiet,
-    )
+    """The :class:`AdversaryTrainConfig` of parsed ``train-adversary`` arguments (``--realism-weight`` is the
+    ``realism`` key of ``reward_weights``)."""
+    values = option_values(args, AdversaryTrainConfig)
+    values["reward_weights"]["realism"] = args.realism_weight
+    return AdversaryTrainConfig(**values)

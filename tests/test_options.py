@@ -81,3 +81,37 @@ def test_train_agent_requires_out():
 
     with pytest.raises(SystemExit):
         _parse(add_arguments, [])
+
+
+def test_train_adversary_options_parse_to_the_config_built_by_hand():
+    from agents.adversary_config import AdversaryTrainConfig, add_arguments, config_from_args
+    from tae_env.multi_agent import RewardWeights
+
+    argv = [
+        *("--ego", "keep-lane", "--timesteps", "64", "--k", "2", "--seed", "5", "--out", "adv", "--n-envs", "3"),
+        *("--n-steps", "16", "--env", "TAE-Stress-Merge-v0", "--env-config", '{"vehicles_count": 20}'),
+        *("--realism-weight", "0.25", "--reward-weights", '{"proximity": 0.05}', "--log-every", "0", "--quiet"),
+    ]
+    assert config_from_args(_parse(add_arguments, argv)) == AdversaryTrainConfig(
+        out="adv",
+        ego="keep-lane",
+        timesteps=64,
+        k=2,
+        seed=5,
+        n_envs=3,
+        n_steps=16,
+        env_id="TAE-Stress-Merge-v0",
+        config={"vehicles_count": 20},
+        reward_weights={"proximity": 0.05, "realism": 0.25},
+        log_every=0,
+        quiet=True,
+    )
+    defaults = config_from_args(_parse(add_arguments, ["--out", "adv"]))
+    assert defaults == AdversaryTrainConfig(out="adv", reward_weights={"realism": RewardWeights().realism})
+
+
+def test_train_adversary_reward_weights_error_names_the_flag():
+    from agents.adversary_config import add_arguments, config_from_args
+
+    with pytest.raises(BadInput, match="--reward-weights must be a JSON dict"):
+        config_from_args(_parse(add_arguments, ["--out", "adv", "--reward-weights", "[1]"]))
