@@ -25,7 +25,9 @@ collisions included) rates with Wilson 95 % intervals, the adversary-at-fault ra
 minimum ego distance fell under 2 m (closer than two vehicles side by side in adjacent lanes), background
 collisions of adversaries per episode, the mean realism cost and negative log prior density per agent-step, the
 mean aggressiveness in effect and the adversaries' mean bounding-box gap to the ego (t 95 % intervals), collision
-types, and the env steps/s of the mode (wall clock, the controller included). Per trained adversary
+types, and the env steps/s of the mode (wall clock, the controller included). Each mode is one task of the
+shared pool (:func:`agents.rollouts.run_tasks`): its episodes run in order in one process and env, so
+``--workers`` and ``--backend ray`` change where modes run, not their records. Per trained adversary
 (``comparison``): its ego-at-fault rate over ``sample``'s and over the best sweep's, and its realism cost beside
 the largest sweep offset's.
 """
@@ -36,6 +38,7 @@ import argparse
 import json
 import time
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -43,8 +46,10 @@ import numpy as np
 
 from agents.adversary import AdversaryController, load_adversary
 from agents.evaluation import rate_text
+from agents.rollouts import cached_env, check_pool, run_tasks
 from agents.statistics import mean_interval, wilson_interval
 from benchmarks.report import header, publish
+from generators.errors import BadInput
 from tae_env.config import json_dict_arg
 
 MODES = ("sample", "sweep", "scripted", "random", "adversary")
@@ -120,6 +125,62 @@ def run_mode(
         records.append({k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in rec.items()})
     wall = time.perf_counter() - t0
     return {"summary": summarize(records, steps, wall), "episodes": records}
+
+
+@dataclass(frozen=True)
+class ModeTask:
+    """One mode's episodes for the pool: ``mode`` is its reported name, ``kind`` the mode it runs (``sample``,
+    ``sweep``, ``scripted``, ``random`` or ``adversary``), ``model`` the run directory or model.zip of an
+    ``adversary`` mode, ``options`` the reset options; the other fields make the adversary env."""
+
+    mode: str
+    kind: str
+    seeds: tuple[int, ...]
+    ego: str
+    k: int
+    env_config: dict | None
+    env_id: str
+    reward_weights: dict | None
+    model: str | None = None
+    options: dict | None = None
+
+
+def mode_env(task: ModeTask) -> Any:
+    """This process's adversary env for ``task``, made on first use (modes with the same settings share it)."""
+    from agents.adversary_env import parallel_env
+
+    def make() -> Any:
+        return parallel_env(
+            ego=task.ego, k=task.k, config=task.env_config, env_id=task.env_id, reward_weights=task.reward_weights
+        )
+
+    settings = (task.ego, task.k, task.env_config, task.env_id, task.reward_weights)
+    return cached_env(("adversary-env", json.dumps(settings, sort_keys=True)), make)
+
+
+def run_mode_task(task: ModeTask) -> dict[str, Any]:
+    """:func:`run_mode` for one pool task; returns its mode's name, summary and per-episode records."""
+    controller = None
+    if task.model is not None:
+        controller = cached_env(
+            ("adversary-model", task.model), lambda: AdversaryController(load_adversary(task.model)[0])
+        )
+    result = run_mode(mode_env(task), task.kind, list(task.seeds), controller, options=task.options)
+    return {"mode": task.mode, **result}
+
+
+def print_mode(result: dict[str, Any]) -> None:
+    """One line of a finished mode's rates and means."""
+    s = result["summary"]
+    print(
+        f"{result['mode']:>12} | ego at fault {s['ego_at_fault_rate']:.1%} | collision {s['ego_collision_rate']:.1%} | "
+        f"near miss {s['near_miss_rate']:.1%} | risky {s['risky_rate']:.1%} | adversary at fault "
+        f"{s['adversary_at_fault_rate']:.1%} | < 2 m {s['closer_than_2m_rate']:.1%} | gap "
+        f"{s['adversary_ego_gap_mean_m_mean']:.1f} m | realism cost {s['realism_cost_mean_mean']:.2f} | "
+        f"aggressiveness {s['aggressiveness_mean_mean']:+.2f} | first at fault "
+        f"{s['episodes_to_first_at_fault'] or '-'} | {s['steps_per_s']:.0f} steps/s",
+        flush=True,
+    )
 
 
 def summarize(records: list[dict], steps: int, wall: float) -> dict[str, Any]:
@@ -265,15 +326,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--throughput-s", type=float, default=0.0, help="also time env steps/s for this many seconds per variant"
     )
+    parser.add_argument(
+        "--workers", type=int, default=1, help="local worker processes, or CPUs of a local Ray instance (default 1)"
+    )
+    parser.add_argument(
+        "--backend",
+        choices=["local", "ray"],
+        default="local",
+        help="local processes, or Ray tasks; one task per mode (same records either way)",
+    )
+    parser.add_argument("--address", default=None, help="ray only: cluster address (default: start a local instance)")
     parser.add_argument("--json", help="write the result here")
     args = parser.parse_args(argv)
-    from agents.adversary_env import parallel_env
+    try:
+        check_pool(args.workers, args.backend, args.address)
+    except BadInput as exc:
+        parser.error(str(exc))
 
-    runs: dict[str, tuple[AdversaryController, dict]] = {}
+    runs: dict[str, tuple[str, dict]] = {}
     for path in args.model or []:
-        model, record = load_adversary(path)
+        _, record = load_adversary(path)
         name = "adversary" if len(args.model) == 1 else f"adversary:{_run_name(path)}"
-        runs[name] = (AdversaryController(model), record)
+        runs[name] = (path, record)
     first = next(iter(runs.values()))[1] if runs else {}
     cfg = first.get("config", {})
     for name, (_, record) in runs.items():
@@ -295,28 +369,28 @@ def main(argv: list[str] | None = None) -> int:
             parser.error("mode adversary needs --model")
         modes += list(runs)
     env_id = cfg.get("env_id", "TAE-Stress-v0")
-    envs = {}
     seeds = list(range(args.seed, args.seed + args.episodes))
-    results = {}
+    tasks = []
     for mode in modes:
-        controller, record = runs.get(mode, (None, first))
-        weights = record.get("reward_weights")
-        key = json.dumps(weights, sort_keys=True)
-        if key not in envs:
-            envs[key] = parallel_env(ego=args.ego, k=k, config=env_config, env_id=env_id, reward_weights=weights)
-        base_mode = "adversary" if mode in runs else "sweep" if mode in sweeps else mode
-        options = {"behavior": {"program": "sweep", "offset": sweeps[mode]}} if mode in sweeps else None
-        results[mode] = run_mode(envs[key], base_mode, seeds, controller, options=options)
-        s = results[mode]["summary"]
-        print(
-            f"{mode:>12} | ego at fault {s['ego_at_fault_rate']:.1%} | collision {s['ego_collision_rate']:.1%} | "
-            f"near miss {s['near_miss_rate']:.1%} | risky {s['risky_rate']:.1%} | adversary at fault "
-            f"{s['adversary_at_fault_rate']:.1%} | < 2 m {s['closer_than_2m_rate']:.1%} | gap "
-            f"{s['adversary_ego_gap_mean_m_mean']:.1f} m | realism cost {s['realism_cost_mean_mean']:.2f} | "
-            f"aggressiveness {s['aggressiveness_mean_mean']:+.2f} | first at fault "
-            f"{s['episodes_to_first_at_fault'] or '-'} | {s['steps_per_s']:.0f} steps/s",
-            flush=True,
+        model, record = runs.get(mode, (None, first))
+        tasks.append(
+            ModeTask(
+                mode=mode,
+                kind="adversary" if mode in runs else "sweep" if mode in sweeps else mode,
+                seeds=tuple(seeds),
+                ego=args.ego,
+                k=k,
+                env_config=env_config,
+                env_id=env_id,
+                reward_weights=record.get("reward_weights"),
+                model=model,
+                options={"behavior": {"program": "sweep", "offset": sweeps[mode]}} if mode in sweeps else None,
+            )
         )
+    done = run_tasks(
+        run_mode_task, tasks, workers=args.workers, backend=args.backend, address=args.address, on_result=print_mode
+    )
+    results = {r["mode"]: {"summary": r["summary"], "episodes": r["episodes"]} for r in done}
     summaries = {m: r["summary"] for m, r in results.items()}
     best = best_sweep(summaries, sweeps)
     comparison = compare(summaries, list(runs), best, sweeps)
@@ -352,7 +426,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     speed = None
     if args.throughput_s > 0:
-        speed = throughput(next(iter(envs.values())), args.throughput_s)
+        speed = throughput(mode_env(tasks[0]), args.throughput_s)
         print(
             "\n"
             + ", ".join(f"{k} {v['steps_per_s_median']:.1f} steps/s" for k, v in speed.items() if isinstance(v, dict))
