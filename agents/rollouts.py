@@ -11,6 +11,7 @@ and the closed-loop, diversity and importance benchmarks.
 
 from __future__ import annotations
 
+import argparse
 from collections.abc import Callable, Hashable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
@@ -143,6 +144,18 @@ def import_ray() -> Any:
     except ImportError as exc:
         raise BadInput("--backend ray needs Ray: pip install ray (or pip install 'tae-stress[ray]')") from exc
     return ray
+
+
+def add_pool_arguments(parser: argparse.ArgumentParser, workers_default: int, workers_help: str) -> None:
+    """Add the pool's ``--workers`` (default ``workers_default``), ``--backend`` and ``--address`` to ``parser``."""
+    parser.add_argument("--workers", type=int, default=workers_default, help=workers_help)
+    parser.add_argument(
+        "--backend",
+        choices=list(BACKENDS),
+        default="local",
+        help="local processes, or Ray tasks (same results for the same seeds)",
+    )
+    parser.add_argument("--address", default=None, help="ray only: cluster address (default: start a local instance)")
 
 
 def check_pool(workers: int, backend: str, address: str | None = None) -> None:

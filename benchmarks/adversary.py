@@ -46,7 +46,7 @@ import numpy as np
 
 from agents.adversary import AdversaryController, load_adversary
 from agents.evaluation import rate_text
-from agents.rollouts import cached_env, check_pool, run_tasks
+from agents.rollouts import add_pool_arguments, cached_env, check_pool, run_tasks
 from agents.statistics import mean_interval, wilson_interval
 from benchmarks.report import header, publish
 from generators.errors import BadInput
@@ -326,16 +326,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--throughput-s", type=float, default=0.0, help="also time env steps/s for this many seconds per variant"
     )
-    parser.add_argument(
-        "--workers", type=int, default=1, help="local worker processes, or CPUs of a local Ray instance (default 1)"
+    add_pool_arguments(
+        parser, 1, "local worker processes, or CPUs of a local Ray instance; one task per mode (default 1)"
     )
-    parser.add_argument(
-        "--backend",
-        choices=["local", "ray"],
-        default="local",
-        help="local processes, or Ray tasks; one task per mode (same records either way)",
-    )
-    parser.add_argument("--address", default=None, help="ray only: cluster address (default: start a local instance)")
     parser.add_argument("--json", help="write the result here")
     args = parser.parse_args(argv)
     try:
