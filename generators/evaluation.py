@@ -191,6 +191,7 @@ def evaluate(
     baseline_fit_split: str | None = None,
     knob_windows: int = 2000,
     maneuvers: dict | None = None,
+    decisions: dict | None = None,
 ) -> dict:
     """All metrics for each named model and the baselines on windows ``arrays``.
 
@@ -199,7 +200,9 @@ def evaluate(
     ``baseline_fit``: the windows of another split (named ``baseline_fit_split``) on which the lateral-velocity
     intention baseline's threshold is chosen; without it only the majority-class baseline is reported.
     ``knob_windows``: windows of the knob-authority sweep. ``maneuvers``: the dataset manifest's maneuver
-    statistics, against which the knob's lane-change and gap trends are compared (``population_comparison``)."""
+    statistics, against which the knob's lane-change and gap trends are compared (``population_comparison``).
+    ``decisions``: per model name, its checkpoint's lane-change decision (:mod:`generators.lane_change_decision`),
+    reported by the knob authority."""
     if dpgmm_repeats < 1:
         raise BadInput(f"dpgmm_repeats must be >= 1, got {dpgmm_repeats}; pass --dpgmm-repeats 1 or more")
     if max_windows:
@@ -225,7 +228,9 @@ def evaluate(
             entry["dpgmm_clusters_encoded_remaining"] = dpgmm_cluster_counts(modes, seed)
             entry.update(behavior_metrics(res, data))
             entry["controllability"] = controllability(model, data)
-            entry["knob_authority"] = knob_authority(model, data, seed=seed, max_windows=knob_windows)
+            entry["knob_authority"] = knob_authority(
+                model, data, seed=seed, max_windows=knob_windows, decision=(decisions or {}).get(name)
+            )
             if maneuvers:
                 entry["population_comparison"] = population_comparison(entry["knob_authority"], maneuvers)
         result[name] = entry

@@ -20,6 +20,12 @@ of a split, all decoded with the encoded Gaussian latent:
   width centred one width beside the target's lane centre; negative values are vehicles overlapping alongside.
   Quantiles 10 / 50 / 90 % over the lane changes that have such a neighbour (NaN-free counts reported).
 
+**The decision** (when the checkpoint has one, :mod:`generators.lane_change_decision`): per offset, the
+decision's lane-change probability within 3 s at the windows' driver scores u - s, and the quantiles of the gaps it
+accepts (front and rear bumper gaps of the target lane, each window's gap weighted by its probability of changing
+into that lane: the distribution of the gaps of the lane changes it would sample). This is what the behavior
+programs sample lane changes from, so the comparison with the population below reads it.
+
 **Against the population** (:func:`population_comparison`, when the dataset's manifest has the maneuver statistics
 of :mod:`generators.maneuvers`): the population's lane changes per vehicle-km per aggressiveness band of its highway
 scenes are fitted by a log-linear rate ``r(a) = A exp(b a)`` (weighted least squares on log rates, weights = lane
@@ -37,6 +43,7 @@ import torch
 from torch.nn import functional as fnn
 
 from generators.intention_metrics import target_lane_frame
+from generators.lane_change_decision import LaneChangeDecision, decision_features, driver_scores
 from generators.tae import N_INTENTIONS, TAE
 from generators.training import model_inputs
 
@@ -152,26 +159,65 @@ def lane_change_authority(
     }
 
 
+def _weighted_quantiles(v: np.ndarray, w: np.ndarray) -> dict:
+    ok = np.isfinite(v) & (w > 0)
+    v, w = v[ok], w[ok]
+    out: dict = {"weight": float(w.sum())}
+    order = np.argsort(v, kind="stable")
+    cum = np.cumsum(w[order])
+    for q in GAP_QUANTILES:
+        key = f"q{round(q * 100):02d}"
+        out[key] = float(v[order][min(np.searchsorted(cum, q * cum[-1]), v.size - 1)]) if v.size else None
+    return out
+
+
+def decision_authority(decision: LaneChangeDecision, feats: dict[str, np.ndarray], u: np.ndarray) -> dict:
+    """The decision's lane-change probability and accepted-gap quantiles at driver scores u [N] (see the module
+    docstring)."""
+    p = decision.probabilities(u, feats)
+    change = p[:, 1:]  # [N, 2] left, right
+    out = {
+        "p_lane_change": float(change.sum(1).mean()),
+        "p_left": float(change[:, 0].mean()),
+        "p_right": float(change[:, 1].mean()),
+    }
+    for side in ("front", "rear"):
+        out[f"accepted_gap_{side}_m"] = _weighted_quantiles(feats[side].ravel(), change.ravel())
+    return out
+
+
 @torch.no_grad()
-def knob_authority(model: TAE, data: dict[str, torch.Tensor], seed: int = 0, max_windows: int = 2000) -> dict:
+def knob_authority(
+    model: TAE,
+    data: dict[str, torch.Tensor],
+    seed: int = 0,
+    max_windows: int = 2000,
+    decision: LaneChangeDecision | None = None,
+) -> dict:
     """Headway, lane-change and accepted-gap authority of the aggressiveness knob per offset of ``SWEEP_OFFSETS``
     over the first ``max_windows`` windows of ``data`` (see the module docstring); intentions are sampled from a
-    generator seeded with ``seed``."""
+    generator seeded with ``seed``. With the checkpoint's ``decision``, each offset also reports it."""
     model.eval()
     n = min(max_windows, data["target_fut"].shape[0])
     batch = {k: v[:n] for k, v in data.items()}
     out = model(model_inputs(batch), rollout="numba", decode=False)
     gen = torch.Generator().manual_seed(seed)
+    if decision is not None:
+        feats = decision_features(batch)
+        u_driver = driver_scores(
+            out["u"][:, 0].numpy().astype(np.float64), batch["scene_id"].numpy(), batch["vehicle_id"].numpy()
+        )
     rows = []
     for s in SWEEP_OFFSETS:
         u = out["u"] - s  # score offset s -> u - s
-        rows.append(
-            {
-                "offset_sigma": s,
-                "headway": headway_authority(model, out, u),
-                **lane_change_authority(model, out, batch, u, gen),
-            }
-        )
+        row = {
+            "offset_sigma": s,
+            "headway": headway_authority(model, out, u),
+            **lane_change_authority(model, out, batch, u, gen),
+        }
+        if decision is not None:
+            row["decision"] = decision_authority(decision, feats, u_driver - s)
+        rows.append(row)
     return {
         "windows": n,
         "offsets_sigma": list(SWEEP_OFFSETS),
@@ -203,11 +249,14 @@ def population_trends(maneuvers: dict, scenario: str = "highway") -> dict | None
 
 def population_comparison(knob: dict, maneuvers: dict) -> dict | None:
     """Per offset: the model's lane-change probability ratio to offset 0 beside the population's ``exp(b s)`` and
-    whether they agree within ``POPULATION_TOLERANCE``; median accepted-gap changes beside the population's."""
+    whether they agree within ``POPULATION_TOLERANCE``; median accepted-gap changes beside the population's. The
+    model's figures are its decision's where the knob has them (``source``), else the intention head's and the
+    decoded lane changes'."""
     trends = population_trends(maneuvers)
     if trends is None:
         return None
-    rows = {r["offset_sigma"]: r for r in knob["per_offset"]}
+    source = "decision" if all("decision" in r for r in knob["per_offset"]) else "intention_head"
+    rows = {r["offset_sigma"]: r.get("decision", r) for r in knob["per_offset"]}
     base = rows.get(0.0)
     if base is None or not base["p_lane_change"] > 0:
         return None
@@ -225,7 +274,11 @@ def population_comparison(knob: dict, maneuvers: dict) -> dict | None:
         for side in ("front", "rear"):
             m0, m1 = base[f"accepted_gap_{side}_m"].get("q50"), r[f"accepted_gap_{side}_m"].get("q50")
             slope = trends.get(f"gap_{side}_median_m_per_sigma")
-            entry[f"model_gap_{side}_median_change_m"] = None if m0 is None or m1 is None else m1 - m0
-            entry[f"population_gap_{side}_median_change_m"] = None if slope is None else slope * s
+            change = None if m0 is None or m1 is None else m1 - m0
+            expected = None if slope is None else slope * s
+            entry[f"model_gap_{side}_median_change_m"] = change
+            entry[f"population_gap_{side}_median_change_m"] = expected
+            if s and change is not None and expected:
+                entry[f"gap_{side}_within_tolerance"] = bool(abs(change / expected - 1.0) <= POPULATION_TOLERANCE)
         per_offset.append(entry)
-    return {"trends": trends, "tolerance": POPULATION_TOLERANCE, "per_offset": per_offset}
+    return {"trends": trends, "tolerance": POPULATION_TOLERANCE, "source": source, "per_offset": per_offset}

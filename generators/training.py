@@ -145,6 +145,10 @@ class TrainConfig:
         },
     )
     seed: int = field(default=0, metadata={"help": "seed of initialization, shuffling and prior samples"})
+    lane_change_decision: bool = field(
+        default=False,
+        metadata={"help": "also fit the score-conditioned lane-change decision on the training windows (default off)"},
+    )
     select: str = field(
         default="last",
         metadata={
@@ -423,6 +427,7 @@ def train_path_state(out: Path) -> Path:
 
 def _to_tensors(arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
     keys = (*MODEL_KEYS, "target_fut", "intention_label", "headway_label")
+    keys += tuple(k for k in ("scene_id", "vehicle_id") if k in arrays)  # who drives each window
     return {k: torch.from_numpy(np.ascontiguousarray(arrays[k])) for k in keys}
 
 
@@ -580,6 +585,10 @@ def train_generator(
                 state["best"] = best
             save_file({**trainer.state_tensors(), **best_tensors}, tmp, metadata={"state": json.dumps(state)})
     chosen = selector.apply(model, len(log))
+    if train_config.lane_change_decision:  # generators.lane_change_decision, on the kept weights' encoder
+        from generators.lane_change_decision import fit_for_model
+
+        decision = fit_for_model(model, train).to_dict()
     metadata = {
         "dataset_manifest_sha256": manifest_hash,
         "dataset": str(data_dir),
@@ -590,5 +599,7 @@ def train_generator(
         "log": log,
         "package_version": __version__,
     }
+    if train_config.lane_change_decision:
+        metadata["lane_change_decision"] = decision
     save_checkpoint(model, out, metadata)
     return metadata

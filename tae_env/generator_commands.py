@@ -30,6 +30,7 @@ TRAIN_OPTION_ORDER = (
     "intention_weights",
     "lr_semi",
     "seed",
+    "lane_change_decision",
     "select",
 )
 
@@ -72,11 +73,13 @@ def _cmd_eval_generator(args: argparse.Namespace) -> int:
     from generators.atomic_io import atomic_write_json
     from generators.checkpoint import load_checkpoint
     from generators.evaluation import evaluate, evaluate_real_pairs, markdown_table
+    from generators.lane_change_decision import decision_of
     from generators.model_store import default_checkpoint_path
 
     torch.set_num_threads(args.threads)
     ckpt = args.ckpt or str(default_checkpoint_path())
-    models = {"tae": load_checkpoint(ckpt)[0]}
+    tae_model, tae_meta = load_checkpoint(ckpt)
+    models = {"tae": tae_model}
     for name, path in (("tae_no_diversity", args.no_diversity), ("vanilla_aae", args.vanilla)):
         if path:
             models[name] = load_checkpoint(path)[0]
@@ -101,6 +104,7 @@ def _cmd_eval_generator(args: argparse.Namespace) -> int:
             baseline_fit=fit,
             baseline_fit_split=args.baseline_split,
             maneuvers=ds.load_manifest(Path(args.data)).get("maneuvers"),
+            decisions={"tae": decision_of(tae_meta)},
         ),
     }
     if args.ngsim_pairs:

@@ -185,6 +185,42 @@ def test_knob_authority_shape_and_commanded_headway(tiny_dataset, tiny_models):
     assert json.dumps(again, sort_keys=True) == json.dumps(knob, sort_keys=True)  # seeded
 
 
+def test_knob_authority_reports_the_lane_change_decision_and_the_comparison_reads_it(tiny_dataset, tiny_models):
+    from generators.knob_authority import population_comparison
+    from generators.lane_change_decision import LaneChangeDecision
+
+    decision = LaneChangeDecision(
+        b_left=-1.0, b_right=-1.5, b_u=-0.8, b_dv=0.3, c_f0=3.0, c_f1=0.4, ln_s_f=-0.7, c_r0=2.5, c_r1=0.3,
+        c_r2=0.1, ln_s_r=-0.7,
+    )  # fmt: skip
+    root, _ = tiny_dataset
+    data = _to_tensors(ds.load_split(root, "val"))
+    knob = knob_authority(tiny_models["tae"], data, max_windows=150, decision=decision)
+    rows = knob["per_offset"]
+    p = [r["decision"]["p_lane_change"] for r in rows]
+    assert len(p) == len(SWEEP_OFFSETS) and all(b > a for a, b in zip(p, p[1:], strict=False))
+
+    def gaps(median: float) -> dict:
+        return {"gap_front_m_q10_50_90": [5, median, 80], "gap_rear_m_q10_50_90": [5, median, 80]}
+
+    maneuvers = {
+        "by_scenario": {
+            "highway": {
+                "bands": {
+                    "(-1,0]": {"lane_changes_per_vkm": 0.1, "lane_changes": 20, **gaps(40.0)},
+                    "(0,1]": {"lane_changes_per_vkm": 0.2, "lane_changes": 20, **gaps(30.0)},
+                }
+            }
+        }
+    }
+    cmp = population_comparison(knob, maneuvers)
+    assert cmp["source"] == "decision"
+    at = {e["offset_sigma"]: e for e in cmp["per_offset"]}
+    base = next(r for r in rows if r["offset_sigma"] == 1.0)["decision"]["p_lane_change"] / p[SWEEP_OFFSETS.index(0.0)]
+    assert at[1.0]["model_lane_change_ratio"] == pytest.approx(base)
+    assert at[1.0]["population_lane_change_ratio"] == pytest.approx(2.0)
+
+
 def test_evaluate_reports_intention_baselines_and_knob_authority(tmp_path, tiny_dataset, tiny_models, capsys):
     root, _ = tiny_dataset
     result = evaluate(

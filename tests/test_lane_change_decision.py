@@ -1,0 +1,114 @@
+"""The score-conditioned lane-change decision: its probabilities, its fit and its place in the knob authority."""
+
+import numpy as np
+import pytest
+
+from generators.errors import BadInput
+from generators.lane_change_decision import (
+    PARAMETERS,
+    LaneChangeDecision,
+    decision_of,
+    driver_scores,
+    fit_lane_change_decision,
+)
+
+TRUE = LaneChangeDecision(
+    b_left=-1.0, b_right=-1.5, b_u=-0.8, b_dv=0.3, c_f0=3.0, c_f1=0.4, ln_s_f=-0.7, c_r0=2.5, c_r1=0.3, c_r2=0.1,
+    ln_s_r=-0.7,
+)  # fmt: skip
+
+
+def _scenes(n: int, seed: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=n)
+    front = np.where(rng.random((n, 2)) < 0.8, rng.lognormal(3.0, 0.8, (n, 2)), np.nan)
+    rear = np.where(rng.random((n, 2)) < 0.8, rng.lognormal(2.8, 0.8, (n, 2)), np.nan)
+    feats = {
+        "exists": rng.random((n, 2)) < 0.85,
+        "front": front,
+        "rear": rear,
+        "front_dv": np.where(np.isfinite(front), rng.normal(0, 2, (n, 2)), 0.0),
+        "rear_dv": np.where(np.isfinite(rear), rng.normal(0, 2, (n, 2)), 0.0),
+    }
+    return u, feats
+
+
+def test_probabilities_are_a_distribution_and_no_lane_means_no_change():
+    u, feats = _scenes(4000, 0)
+    p = TRUE.probabilities(u, feats)
+    assert p.shape == (4000, 3) and (p >= 0).all()
+    np.testing.assert_allclose(p.sum(1), 1.0, atol=1e-12)
+    assert (p[:, 1:][~feats["exists"]] == 0).all()
+    assert (p[:, 1:] <= 0.5).all()
+
+
+def test_aggressive_scores_change_lanes_more_often_and_into_smaller_gaps():
+    u, feats = _scenes(20000, 1)
+    calm, bold = TRUE.probabilities(u, feats), TRUE.probabilities(u - 1.5, feats)
+    assert bold[:, 1:].sum() > 2.0 * calm[:, 1:].sum()
+    gaps = feats["front"].ravel()
+    ok = np.isfinite(gaps)
+
+    def weighted_median(w: np.ndarray) -> float:
+        order = np.argsort(gaps[ok])
+        cum = np.cumsum(w.ravel()[ok][order])
+        return float(gaps[ok][order][np.searchsorted(cum, 0.5 * cum[-1])])
+
+    assert weighted_median(bold[:, 1:]) < weighted_median(calm[:, 1:])
+
+
+def test_the_fit_recovers_the_parameters_that_made_the_data():
+    u, feats = _scenes(60000, 2)
+    p = TRUE.probabilities(u, feats)
+    rng = np.random.default_rng(3)
+    draw = rng.random(len(u))
+    crossing = np.where(draw < p[:, 1], 1, np.where(draw < p[:, 1] + p[:, 2], 2, 0))
+    fitted = fit_lane_change_decision(u, feats, crossing)
+    for name in ("b_u", "c_f1", "b_left", "c_f0"):
+        assert getattr(fitted, name) == pytest.approx(getattr(TRUE, name), abs=0.25), name
+    assert fitted.train_lane_changes == int((crossing > 0).sum())
+
+
+def test_too_few_lane_changes_is_a_clear_error():
+    u, feats = _scenes(100, 4)
+    with pytest.raises(BadInput, match="at least 10 lane changes"):
+        fit_lane_change_decision(u, feats, np.zeros(100, dtype=np.int64))
+
+
+def test_metadata_round_trip_and_old_checkpoints():
+    assert decision_of({}) is None
+    assert decision_of({"lane_change_decision": TRUE.to_dict()}) == TRUE
+    broken = {k: v for k, v in TRUE.to_dict().items() if k != PARAMETERS[0]}
+    with pytest.raises(BadInput, match="lacks"):
+        decision_of({"lane_change_decision": broken})
+
+
+def test_driver_scores_average_each_drivers_windows():
+    u = np.array([1.0, 3.0, 5.0, -1.0])
+    out = driver_scores(u, np.array([0, 0, 1, 0]), np.array([7, 7, 7, 8]))
+    np.testing.assert_allclose(out, [2.0, 2.0, 5.0, -1.0])
+
+
+def test_train_generator_fits_the_decision_into_the_checkpoint(tmp_path, tiny_dataset, monkeypatch):
+    """The training option fits the decision on the kept weights' encoder and stores it in the metadata (the tiny
+    dataset has too few lane changes for a fit, so the data is given ten more by relabelling windows)."""
+    from generators import lane_change_decision as lcd
+    from generators.checkpoint import read_metadata
+    from generators.training import TrainConfig, train_generator
+
+    real = lcd.future_crossing
+
+    def more_crossings(batch):
+        out = real(batch)
+        out[:10] = 1 + np.arange(10) % 2
+        return out
+
+    monkeypatch.setattr(lcd, "future_crossing", more_crossings)
+    root, _ = tiny_dataset
+    out = tmp_path / "tae.safetensors"
+    cfg = TrainConfig(epochs=1, batch_size=16, diversity_epochs=0, lane_change_decision=True)
+    small = dict(feature_dim=32, actor_channels=16, lane_dim=16, decoder_hidden=32)
+    meta = train_generator(root, out, cfg, small, progress=False, max_train_windows=64)
+    stored = decision_of(read_metadata(out))
+    assert stored is not None and stored.to_dict() == meta["lane_change_decision"]
+    assert stored.train_windows <= 64 and stored.train_lane_changes >= 10
