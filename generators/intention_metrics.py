@@ -58,19 +58,17 @@ def classification_report(pred: np.ndarray, label: np.ndarray) -> dict:
 def target_lane_frame(data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """The lane-graph segment nearest each target's present position (the window origin): ``centre`` [N, 2] (m,
     window frame), unit ``direction`` [N, 2], leftward unit ``left`` [N, 2], ``width`` [N] (m) and its
-    relations ``rel`` [N, 4] (predecessor, successor, left, right node index within the window; -1 none)."""
+    relations ``rel`` [N, 4] (predecessor, successor, left, right node index within the window; -1 none; only
+    when ``data`` has ``lane_rel``)."""
     nodes = data["lane_nodes"]
     origin = torch.zeros(nodes.shape[0], 2, dtype=nodes.dtype)
     nearest, direction, left = nearest_lane_segment(origin, nodes, data["lane_mask"].bool())
     rows = torch.arange(nodes.shape[0])
     node = nodes[rows, nearest]
-    return {
-        "centre": node[:, :2],
-        "direction": direction,
-        "left": left,
-        "width": node[:, 4],
-        "rel": data["lane_rel"][rows, nearest].long(),
-    }
+    frame = {"centre": node[:, :2], "direction": direction, "left": left, "width": node[:, 4]}
+    if "lane_rel" in data:
+        frame["rel"] = data["lane_rel"][rows, nearest].long()
+    return frame
 
 
 def leftward_velocity(data: dict[str, torch.Tensor]) -> np.ndarray:

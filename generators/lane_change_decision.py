@@ -38,6 +38,8 @@ from torch.nn import functional as fnn
 from generators.errors import BadInput
 from generators.intention_metrics import target_lane_frame
 
+#: Horizon (s) of the decision's probabilities: the windows' future.
+DECISION_HORIZON_S = 3.0
 #: Sides of the decision, in the intention classes' order after "keep" (1 left, 2 right).
 SIDES = (("left", 1.0), ("right", -1.0))
 #: A lane-graph node within this share of a lane width of one width beside the target's lane centre, and within

@@ -21,6 +21,11 @@ from generators.labels import INTENTIONS
 BEHAVIOR_PROGRAMS = ("sample", "encode", "sweep", "fixed")
 #: TAE inference backends (see :mod:`tae_env.tae_policy`); all give the same plans to float32 rounding.
 INFERENCE_BACKENDS = ("cpu", "torchscript", "eager")
+#: Who decides when a free TAE driver changes lanes: "gap_rule" = TAE's encoded intention rates (the data's class
+#: frequencies under ``sample``) and the env's gap acceptance (``gap_acceptance``); "decision" = the checkpoint's
+#: score-conditioned lane-change decision (:mod:`generators.lane_change_decision`) at the driver's score and the
+#: gaps of the neighbouring lanes, nothing else.
+LANE_CHANGE_MODELS = ("gap_rule", "decision")
 #: Observation features the fast Kinematics builder supports.
 KINEMATIC_FEATURES = ("presence", "x", "y", "vx", "vy", "heading", "cos_h", "sin_h")
 
@@ -82,6 +87,7 @@ def default_config(scenario: str) -> dict[str, Any]:
         "collision_penalty": 1.0,  # subtracted from the reward on the step the ego crashes
         "risky_distance": 0.5,  # m, outline distance under which the ego's situation counts as risky
         "gap_acceptance": dict(DEFAULT_GAP_ACCEPTANCE),  # lane-change gaps: max(min_gap_m, fraction*tau*v)
+        "lane_change_model": "gap_rule",  # who decides free TAE drivers' lane changes, see LANE_CHANGE_MODELS
         "reaction_time_s": 0.0,  # s a TAE driver takes from a danger to emergency braking (0 = at once)
         "show_plans": False,  # draw the TAE plans in rgb_array frames
         "torch_threads": 1,  # torch/BLAS threads inside TAE inference only, restored after; None = process setting
@@ -267,6 +273,8 @@ def validate_config(config: Mapping[str, Any] | None, scenario: str) -> dict[str
     _number("gap_acceptance.imposed_decel_mps2", ga["imposed_decel_mps2"], 0.0, 20.0)
     _number("gap_acceptance.decel_exponent", ga["decel_exponent"], 0.0, 10.0)
     cfg["gap_acceptance"] = {k: float(v) for k, v in ga.items()}
+    if cfg["lane_change_model"] not in LANE_CHANGE_MODELS:
+        raise _fail("lane_change_model", cfg["lane_change_model"], f"one of {list(LANE_CHANGE_MODELS)}")
     threads = cfg["torch_threads"]
     if threads is not None:
         _number("torch_threads", threads, 1, 256, integer=True)

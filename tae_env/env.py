@@ -20,6 +20,8 @@ from highway_env.envs.highway_env import HighwayEnv
 from highway_env.envs.merge_env import MergeEnv
 from highway_env.road.road import RoadNetwork
 
+from generators.errors import BadInput
+from generators.lane_change_decision import decision_of
 from tae_env import behavior_programs, metrics, rendering, tracking
 from tae_env.config import validate_behavior, validate_config
 from tae_env.lane_changes import INTENTION_WINDOW_S, LANE_END_WARNING_M
@@ -57,7 +59,7 @@ _ROADS_LOCK = threading.Lock()
 
 
 def _road_assets(
-    key: tuple, make_network, model, backend: str, threads: int | None
+    key: tuple, make_network, model, backend: str, threads: int | None, decision=None
 ) -> tuple[RoadNetwork, LaneTable, TAEPolicy]:
     """Network, lane table and TAE policy of a road, built once per process (they are static; the policy's
     inference is serialized by its lock, see :class:`tae_env.tae_policy.TAEPolicy`)."""
@@ -65,7 +67,7 @@ def _road_assets(
     with _ROADS_LOCK:
         if full_key not in _ROADS:
             network = make_network()
-            policy = TAEPolicy(model, network, backend=backend, threads=threads)
+            policy = TAEPolicy(model, network, backend=backend, threads=threads, lane_change_decision=decision)
             _ROADS[full_key] = (network, LaneTable(network), policy)
         return _ROADS[full_key]
 
@@ -90,6 +92,12 @@ class _TAEStress:
             )
         cfg = validate_config(config, self.SCENARIO)
         self.model, self.model_metadata = load_model(cfg["checkpoint"])
+        if cfg["lane_change_model"] == "decision" and decision_of(self.model_metadata) is None:
+            raise BadInput(
+                f"config['lane_change_model'] = 'decision' needs a checkpoint with a lane-change decision, and "
+                f"{cfg['checkpoint'] or 'the bundled checkpoint'} has none: train one with `tae-stress "
+                "train-generator --lane-change-decision` or use lane_change_model 'gap_rule'"
+            )
         self.scene: Scene | None = None
         self._episode_behavior: dict | None = None
         AbstractEnv.__init__(self, config=cfg, render_mode=render_mode)
@@ -208,7 +216,8 @@ class _TAEStress:
     def _assets(self, make_network) -> tuple[RoadNetwork, LaneTable, TAEPolicy]:
         key = (self.SCENARIO, self.config["lanes_count"], float(self.config["duration"]))
         cfg = self.config
-        return _road_assets(key, make_network, self.model, cfg["inference_backend"], cfg["torch_threads"])
+        decision = decision_of(self.model_metadata)
+        return _road_assets(key, make_network, self.model, cfg["inference_backend"], cfg["torch_threads"], decision)
 
     def _reset(self) -> None:
         cfg = self.config

@@ -6,7 +6,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import torch
 
+from generators.lane_change_decision import DECISION_HORIZON_S, LANE_SEARCH_M, decision_features
 from tae_env import traffic
 from tae_env.scene import OBSTACLE, Scene
 from tae_env.traffic import IDM
@@ -17,10 +19,68 @@ LANE_END_WARNING_M = 150.0
 INTENTION_WINDOW_S = 5.0
 
 
+def decision_windows(scene: Scene, rows: np.ndarray) -> dict[str, torch.Tensor]:
+    """The present frame of each row's surroundings laid out as a dataset window's (positions relative to the row,
+    world axes), as :func:`generators.lane_change_decision.decision_features` reads it: every other vehicle and
+    obstacle on the road as a neighbour, and the lane-graph nodes within ``LANE_SEARCH_M`` + 10 m along the road."""
+    s = scene.traffic
+    others = np.flatnonzero(s.active)
+    rel_x = s.x[others][None, :] - s.x[rows, None]  # [R, K]
+    rel_y = s.y[others][None, :] - s.y[rows, None]
+    vx, vy = s.vx, s.vy
+    nbr = np.zeros((len(rows), len(others), 1, 5))
+    nbr[:, :, 0, 0], nbr[:, :, 0, 1] = rel_x, rel_y
+    nbr[:, :, 0, 2], nbr[:, :, 0, 3] = vx[others][None, :], vy[others][None, :]
+    mask = others[None, :] != rows[:, None]
+    target = np.zeros((len(rows), 1, 5))
+    target[:, 0, 2], target[:, 0, 3] = vx[rows], vy[rows]
+    policy = scene.policy
+    reach = LANE_SEARCH_M + 10.0
+    lo = np.searchsorted(policy.lane_x, s.x[rows] - reach)
+    hi = np.searchsorted(policy.lane_x, s.x[rows] + reach)
+    m = max(int((hi - lo).max()), 1)
+    pick = np.minimum(lo[:, None] + np.arange(m)[None, :], len(policy.lane_x) - 1)
+    nodes = policy.lane_nodes.numpy().astype(np.float64)[pick]  # [R, M, 5]
+    nodes[..., 0] -= s.x[rows, None]
+    nodes[..., 1] -= s.y[rows, None]
+    as_t = torch.from_numpy
+    return {
+        "nbr_hist": as_t(nbr),
+        "nbr_mask": as_t(mask[:, :, None]),
+        "nbr_size": as_t(np.stack([s.length[others], s.width[others]], -1)[None].repeat(len(rows), 0)),
+        "target_size": as_t(np.stack([s.length[rows], s.width[rows]], -1)),
+        "target_hist": as_t(target),
+        "lane_nodes": as_t(nodes),
+        "lane_mask": as_t(np.arange(m)[None, :] < (hi - lo)[:, None]),
+    }
+
+
+def decision_lane_changes(scene: Scene, free: np.ndarray, rng: np.random.Generator) -> None:
+    """Free rows start a lane change as TAE's lane-change decision says: it gives the probability of a change to
+    each side within ``DECISION_HORIZON_S`` at the driver's score and the neighbouring lanes' gaps, so a row starts
+    one in this replan interval with ``p_k * replan_interval / DECISION_HORIZON_S``; the change then begins at once
+    (the decision has accepted the gap). One uniform per row from ``rng``."""
+    d = scene.drivers
+    feats = decision_features(decision_windows(scene, free))
+    probs = scene.policy.lane_change_decision.probabilities(d.u_fixed[free], feats)
+    scale = scene.config["replan_interval"] / DECISION_HORIZON_S
+    draw = rng.random(len(free))
+    left = draw < probs[:, 1] * scale
+    right = ~left & (draw < (probs[:, 1] + probs[:, 2]) * scale)
+    go = free[left | right]
+    if len(go):
+        d.intention[go] = np.where(left[left | right], 1, 2)
+        start_lane_changes(scene, go, count_infeasible=False)
+        started = go[d.intention[go] > 0]
+        d.lane_change_active[started] = True
+        scene.metrics.decision_lane_changes += len(started)
+
+
 def lane_change_process(scene: Scene, rows: np.ndarray, rng: np.random.Generator) -> None:
     """Free rows start a lane change with the probability of one in this replan interval.
 
-    TAE's intention probabilities (or, under ``sample``, the training data's class frequencies) are for a 5 s
+    With ``lane_change_model`` "decision", :func:`decision_lane_changes` decides. Otherwise TAE's intention
+    probabilities (or, under ``sample``, the training data's class frequencies) are for a 5 s
     window; a free vehicle starts a left / right change in an interval of ``replan_interval`` seconds with
     probability ``p_k * replan_interval / 5 s``, so the lane-change rate matches them. Draws one uniform per free
     row from ``rng``.
@@ -28,6 +88,9 @@ def lane_change_process(scene: Scene, rows: np.ndarray, rng: np.random.Generator
     d = scene.drivers
     free = rows[(d.intention[rows] < 0) & (scene.traffic.lane[rows] >= 0)]
     if not len(free):
+        return
+    if scene.config["lane_change_model"] == "decision":
+        decision_lane_changes(scene, free, rng)
         return
     prior = scene.policy.intention_prior / scene.policy.intention_prior.sum()
     probs = np.where(d.use_prior_rates[free, None], prior[None, :], d.change_probs[free])
@@ -121,7 +184,10 @@ def gaps_accepted(scene: Scene, rows: np.ndarray) -> np.ndarray:
 
 def update_gap_acceptance(scene: Scene, rows: np.ndarray) -> None:
     """Changes of ``rows`` waiting for a gap start when it is accepted; a change still short of the lane boundary
-    whose gap has closed is given up (the driver steers back and waits for another gap)."""
+    whose gap has closed is given up (the driver steers back and waits for another gap). Under the lane-change
+    decision (``lane_change_model`` "decision") the decision has accepted the gap and nothing is re-checked."""
+    if scene.config["lane_change_model"] == "decision":
+        return
     d = scene.drivers
     pending = rows[(d.intention[rows] > 0) & ~d.lane_change_active[rows]]
     if len(pending):

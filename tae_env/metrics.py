@@ -94,6 +94,7 @@ class EpisodeMetrics:
         self.fallbacks: Counter = Counter()  # TAE vehicle-steps not following their TAE plan, by reason
         self.infeasible_intentions = 0
         self.lane_changes_done = 0
+        self.decision_lane_changes = 0
         self.headway_counts = np.zeros(len(HEADWAY_BINS_S) - 1, dtype=np.int64)
         self.headway_sum = 0.0
         self.headway_n = 0
@@ -144,6 +145,7 @@ class EpisodeMetrics:
             "fallbacks": dict(self.fallbacks),
             "infeasible_intentions": self.infeasible_intentions,
             "lane_changes_done": self.lane_changes_done,
+            "decision_lane_changes": self.decision_lane_changes,
             "mean_time_headway": self.headway_sum / self.headway_n if self.headway_n else float("nan"),
             "time_headway_samples": self.headway_n,
             "time_headway_hist": {"bins_s": HEADWAY_BINS_S.tolist(), "counts": self.headway_counts.tolist()},

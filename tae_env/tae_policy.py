@@ -161,14 +161,19 @@ class TAEPolicy:
         backend: one of :data:`BACKENDS` (see the module docstring).
         threads: torch and BLAS threads of its inference (set for each call and restored after, see
             :func:`inference_threads`); None = the process's settings.
+        lane_change_decision: the checkpoint's lane-change decision (:mod:`generators.lane_change_decision`),
+            None when it has none.
 
     Calls are serialized by a process-wide lock, so one policy may serve envs stepped from several threads.
     """
 
-    def __init__(self, model: TAE, network, backend: str = "cpu", threads: int | None = None) -> None:
+    def __init__(
+        self, model: TAE, network, backend: str = "cpu", threads: int | None = None, lane_change_decision=None
+    ) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.threads = threads
+        self.lane_change_decision = lane_change_decision
         with inference_threads(threads):
             self._build(model, network, backend)
 

@@ -112,3 +112,52 @@ def test_train_generator_fits_the_decision_into_the_checkpoint(tmp_path, tiny_da
     stored = decision_of(read_metadata(out))
     assert stored is not None and stored.to_dict() == meta["lane_change_decision"]
     assert stored.train_windows <= 64 and stored.train_lane_changes >= 10
+
+
+def _checkpoint_with(decision: LaneChangeDecision, path) -> str:
+    from generators.checkpoint import save_checkpoint
+    from generators.model_store import load
+
+    model, meta = load()
+    kept = {k: v for k, v in meta.items() if k not in ("format", "version", "config")}
+    save_checkpoint(model, path, {**kept, "lane_change_decision": decision.to_dict()})
+    return str(path)
+
+
+def _decision_episode(checkpoint: str, steps: int, seed: int = 0) -> dict:
+    import gymnasium as gym
+
+    import tae_env  # noqa: F401 (registers the envs)
+
+    config = {"checkpoint": checkpoint, "lane_change_model": "decision", "vehicles_count": 20, "duration": 40.0}
+    env = gym.make("TAE-Stress-v0", config=config)
+    env.reset(seed=seed)
+    for _ in range(steps):
+        env.step(1)
+    out = env.unwrapped.episode_metrics()
+    env.close()
+    return out
+
+
+def test_closed_loop_lane_changes_follow_the_decision(tmp_path):
+    eager = {**TRUE.to_dict(), "b_left": 8.0, "b_right": 8.0, "c_f0": -3.0, "c_r0": -3.0}
+    never = {**TRUE.to_dict(), "b_left": -40.0, "b_right": -40.0}
+    keen = _checkpoint_with(LaneChangeDecision.from_dict(eager), tmp_path / "keen.safetensors")
+    calm = _checkpoint_with(LaneChangeDecision.from_dict(never), tmp_path / "calm.safetensors")
+    many = _decision_episode(keen, steps=4)
+    assert many["decision_lane_changes"] >= 5
+    again = _decision_episode(keen, steps=4)
+    keys = ("decision_lane_changes", "lane_changes_done", "min_distance")
+    assert [again[k] for k in keys] == [many[k] for k in keys]  # seeded
+    assert _decision_episode(calm, steps=4)["decision_lane_changes"] == 0
+
+
+def test_the_decision_model_needs_a_checkpoint_that_has_one():
+    import gymnasium as gym
+
+    import tae_env  # noqa: F401
+
+    with pytest.raises(BadInput, match="--lane-change-decision"):
+        gym.make("TAE-Stress-v0", config={"lane_change_model": "decision"})
+    with pytest.raises(BadInput, match="lane_change_model"):
+        gym.make("TAE-Stress-v0", config={"lane_change_model": "mobil"})
