@@ -13,6 +13,8 @@ against those done), and the ego's risky (minimum distance < 0.5 m) and collisio
     python -m benchmarks.closed_loop sweep --episodes 50 --intention left \
         --json benchmarks/results/closed_loop_sweep_left.json
     python -m benchmarks.closed_loop realism --checkpoint my_tae.safetensors   # traffic of another TAE checkpoint
+    python -m benchmarks.closed_loop realism \
+        --env-config '{"lane_change_model": "decision"}' --checkpoint tae.safetensors
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from agents.statistics import wilson_interval
 from benchmarks.report import header, publish
 from generators.labels import INTENTIONS
 from generators.model_store import checkpoint_identity
+from tae_env.config import json_dict_arg
 
 OFFSETS = (-3.0, -2.0, -1.0, 0.0, 0.5, 1.0, 1.5)
 SUMMARY_KEYS = (
@@ -45,6 +48,8 @@ SUMMARY_KEYS = (
     "tae_control_share",
     "fallbacks",
     "lane_changes_done",
+    "decision_lane_changes",
+    "tae_vehicle_km",
     "mean_time_headway",
     "time_headway_samples",
     "frames",
@@ -64,6 +69,7 @@ def run_episode(task: tuple[str, dict, int, dict]) -> dict:
     out["headway_bins_s"] = m["time_headway_hist"]["bins_s"]
     out["tae_steps"] = env.metrics.tae_steps
     out["tae_designated_steps"] = env.metrics.tae_designated_steps
+    out["simulation_hz"] = env.config["simulation_frequency"]
     out["background_steps"] = env.metrics.background_steps
     out["headway_sum"] = env.metrics.headway_sum
     tae = [b for b in env.behaviors if b["controller"] == "tae"]
@@ -80,8 +86,27 @@ def prior_histogram(bins_s: np.ndarray, mu: float, sigma: float) -> np.ndarray:
 
 
 def _env_config(args: argparse.Namespace) -> dict:
-    """Env config of every episode: the TAE checkpoint if one was given (else the bundled one)."""
-    return {"checkpoint": args.checkpoint} if args.checkpoint else {}
+    """Env config of every episode: ``--env-config``, and the TAE checkpoint if one was given (else the bundled
+    one)."""
+    config = json_dict_arg(args.env_config)
+    return {**config, "checkpoint": args.checkpoint} if args.checkpoint else config
+
+
+def lane_change_rates(eps: list[dict]) -> dict:
+    """Lane changes of the TAE vehicles per vehicle-km and per vehicle-minute over episodes ``eps``: done (the
+    lane under the vehicle changed) and, under ``lane_change_model`` "decision", started by the decision."""
+    km = sum(e["tae_vehicle_km"] for e in eps)
+    minutes = sum(e["tae_designated_steps"] / e["simulation_hz"] for e in eps) / 60.0
+    done = sum(e["lane_changes_done"] for e in eps)
+    started = sum(e["decision_lane_changes"] for e in eps)
+    return {
+        "tae_vehicle_km": km,
+        "tae_vehicle_minutes": minutes,
+        "done_per_vehicle_km": done / km if km else None,
+        "done_per_vehicle_minute": done / minutes if minutes else None,
+        "decision_started_per_vehicle_km": started / km if km else None,
+        "decision_started_per_vehicle_minute": started / minutes if minutes else None,
+    }
 
 
 def realism(args: argparse.Namespace) -> dict:
@@ -122,6 +147,7 @@ def realism(args: argparse.Namespace) -> dict:
         "background_collision_seeds": [e["seed"] for e in eps if e["background_collisions"] > 0],
         "offroad_vehicle_step_share": offroad,
         "lane_changes_per_episode": float(np.mean([e["lane_changes_done"] for e in eps])),
+        "lane_change_rates": lane_change_rates(eps),
         "ego_collision_rate": float(np.mean([e["collision"] for e in eps])),
         "ego_risky_rate": float(np.mean([e["risky"] for e in eps])),
         "headway": {
@@ -145,6 +171,9 @@ def realism(args: argparse.Namespace) -> dict:
     print(f"| episodes with background collisions | {bg_eps}/{len(eps)} ({bg_eps / len(eps):.1%}) | <= 2% |")
     print(f"| off-road vehicle-steps | {offroad:.4%} | <= 0.1% |")
     print(f"| KL(realized headways, prior) | {kl:.4f} | <= 0.1 |")
+    rates = result["lane_change_rates"]
+    if rates["done_per_vehicle_km"] is not None:
+        print(f"| lane changes done per vehicle-km | {rates['done_per_vehicle_km']:.3f} | 0.153-0.345 (0.23) |")
     return result
 
 
@@ -184,6 +213,7 @@ def sweep(args: argparse.Namespace) -> dict:
                 "background_collision_episode_rate": bg / n,
                 "min_ttc_median_s": float(np.median([e["min_ttc"] for e in group])),
                 "lane_changes_per_episode": float(np.mean([e["lane_changes_done"] for e in group])),
+                "lane_change_rates": lane_change_rates(group),
             }
         )
     hw = [r["mean_time_headway_s"] for r in rows]
@@ -230,6 +260,10 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--workers", type=int, default=2, help="worker processes")
         p.add_argument("--json", help="write the result here")
         p.add_argument("--checkpoint", help="TAE checkpoint that drives the traffic (default: the bundled one)")
+        p.add_argument(
+            "--env-config",
+            help='JSON dict of env config changes for every episode, e.g. \'{"lane_change_model": "decision"}\'',
+        )
         if name == "sweep":
             p.add_argument("--offsets", type=float, nargs="+", default=list(OFFSETS))
             p.add_argument(

@@ -91,6 +91,7 @@ class EpisodeMetrics:
         self.ego_offroad_steps = 0
         self.tae_steps = 0  # vehicle-frames of TAE vehicles following a TAE plan
         self.tae_designated_steps = 0  # vehicle-frames of vehicles designated TAE
+        self.tae_distance_m = 0.0  # m driven by the TAE vehicles (not crashed), summed over vehicles
         self.fallbacks: Counter = Counter()  # TAE vehicle-steps not following their TAE plan, by reason
         self.infeasible_intentions = 0
         self.lane_changes_done = 0
@@ -146,6 +147,7 @@ class EpisodeMetrics:
             "infeasible_intentions": self.infeasible_intentions,
             "lane_changes_done": self.lane_changes_done,
             "decision_lane_changes": self.decision_lane_changes,
+            "tae_vehicle_km": self.tae_distance_m / 1000.0,
             "mean_time_headway": self.headway_sum / self.headway_n if self.headway_n else float("nan"),
             "time_headway_samples": self.headway_n,
             "time_headway_hist": {"bins_s": HEADWAY_BINS_S.tolist(), "counts": self.headway_counts.tolist()},

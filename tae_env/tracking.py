@@ -63,6 +63,7 @@ def step_background(scene: Scene, dt: float) -> None:
     bg_tae = bg[tae & ~s.crashed[bg]]  # crashed vehicles are out of play, not counted
     m = scene.metrics
     m.tae_designated_steps += len(bg_tae)
+    m.tae_distance_m += float(s.speed[bg_tae].sum()) * dt
     counts = np.bincount(reason[bg_tae], minlength=len(FALLBACK_REASONS)).tolist()
     m.tae_steps += counts[0]
     for k in range(1, len(counts)):

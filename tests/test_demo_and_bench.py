@@ -160,11 +160,16 @@ def test_closed_loop_benchmark_drives_traffic_with_the_given_checkpoint(tmp_path
     older = save_checkpoint(model, tmp_path / "relabelled.safetensors", {**meta, "package_version": "0.0.1"})
     out = tmp_path / "realism.json"
     argv = ["realism", "--episodes", "1", "--workers", "1", "--checkpoint", str(older), "--json", str(out)]
+    argv += ["--env-config", '{"vehicles_count": 12}']
     assert closed_loop.main(argv) == 0
     result = json.loads(out.read_text())
     assert result["checkpoint"] == {"path": str(older), "sha256": file_sha256(older)}
-    assert cached_envs()[-1].model_metadata["package_version"] == "0.0.1"  # the env really loaded that file
+    env = cached_envs()[-1]
+    assert env.model_metadata["package_version"] == "0.0.1"  # the env really loaded that file
+    assert env.config["vehicles_count"] == 12  # and the --env-config
     assert result["episodes"] == 1 and 0.0 < result["tae_control_share"] <= 1.0
+    rates = result["lane_change_rates"]
+    assert rates["tae_vehicle_km"] > 0 and rates["done_per_vehicle_km"] >= 0
 
 
 def test_closed_loop_benchmark_names_a_missing_checkpoint(tmp_path, capsys):

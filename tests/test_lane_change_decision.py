@@ -146,6 +146,7 @@ def test_closed_loop_lane_changes_follow_the_decision(tmp_path):
     calm = _checkpoint_with(LaneChangeDecision.from_dict(never), tmp_path / "calm.safetensors")
     many = _decision_episode(keen, steps=4)
     assert many["decision_lane_changes"] >= 5
+    assert 0.0 < many["tae_vehicle_km"] < 20 * 4.0 * 40.0 / 1000.0  # at most 20 vehicles at 40 m/s for 4 s
     again = _decision_episode(keen, steps=4)
     keys = ("decision_lane_changes", "lane_changes_done", "min_distance")
     assert [again[k] for k in keys] == [many[k] for k in keys]  # seeded
