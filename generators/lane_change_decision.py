@@ -20,6 +20,11 @@ log is normal with a mean that falls with aggressiveness (and, behind, rises wit
 follower, ``dv_rear`` m/s). The 0.5 keeps ``p_left + p_right <= 1``. Shifting u therefore moves both the rate of
 lane changes and the gaps accepted: small gaps become acceptable to aggressive drivers.
 
+In closed loop a driver re-checks the gaps while it approaches the lane line, as the population's drivers do
+before they commit: its critical gaps are drawn once, when it starts, from the log-normal conditioned on accepting
+the gaps it started with (:meth:`LaneChangeDecision.critical_quantiles`), and it gives up when a gap falls below
+them.
+
 The parameters are fitted by maximum likelihood (``scipy.optimize.minimize``, L-BFGS-B) on the training windows,
 with the encoder's score and the crossing label of :func:`future_crossing`; the fitted parameters live in the
 checkpoint's metadata (``lane_change_decision``).
@@ -33,6 +38,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 from scipy.optimize import minimize
+from scipy.special import ndtr, ndtri
 from torch.nn import functional as fnn
 
 from generators.errors import BadInput
@@ -142,6 +148,28 @@ class LaneChangeDecision:
         if missing:
             raise BadInput(f"lane_change_decision metadata lacks {sorted(missing)}; refit it with train-generator")
         return cls(**{k: float(data[k]) if k in PARAMETERS else int(data[k]) for k in data})
+
+    def gap_scores(self, u: np.ndarray, feats: dict[str, np.ndarray], side: np.ndarray) -> np.ndarray:
+        """[N, 2] standardized log gaps (front, rear) of the lane on ``side`` [N] (0 left, 1 right) at scores u
+        [N]: ``(ln g - mean ln critical gap) / s``, the argument of the acceptance's Phi (+inf without a
+        neighbour). A gap is accepted by a driver whose critical-gap quantile z lies below its score."""
+        rows = np.arange(len(u))
+        out = np.full((len(u), 2), np.inf)
+        front, rear = feats["front"][rows, side], feats["rear"][rows, side]
+        dv_rear = np.clip(feats["rear_dv"][rows, side], 0.0, MAX_DV_MPS)
+        has_f, has_r = np.isfinite(front), np.isfinite(rear)
+        out[has_f, 0] = (np.log(np.maximum(front[has_f], MIN_GAP_M)) - self.c_f0 - self.c_f1 * u[has_f]) / math.exp(
+            self.ln_s_f
+        )
+        mean_r = self.c_r0 + self.c_r1 * u[has_r] + self.c_r2 * dv_rear[has_r]
+        out[has_r, 1] = (np.log(np.maximum(rear[has_r], MIN_GAP_M)) - mean_r) / math.exp(self.ln_s_r)
+        return out
+
+    def critical_quantiles(self, scores: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """[N, 2] critical-gap quantiles z (standard normal) of drivers who accepted gaps with ``scores`` [N, 2]
+        (:meth:`gap_scores`): drawn from N(0, 1) truncated above at the score (unbounded without a neighbour),
+        one uniform each from ``rng``."""
+        return ndtri(rng.random(scores.shape) * ndtr(scores)).clip(-10.0, 10.0)
 
     def probabilities(self, u: np.ndarray, feats: dict[str, np.ndarray]) -> np.ndarray:
         """[N, 3] probabilities of keep / left / right within 3 s at scores ``u`` [N] for ``feats``."""

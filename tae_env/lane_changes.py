@@ -61,19 +61,48 @@ def decision_lane_changes(scene: Scene, free: np.ndarray, rng: np.random.Generat
     one in this replan interval with ``p_k * replan_interval / DECISION_HORIZON_S``; the change then begins at once
     (the decision has accepted the gap). One uniform per row from ``rng``."""
     d = scene.drivers
+    decision = scene.policy.lane_change_decision
     feats = decision_features(decision_windows(scene, free))
-    probs = scene.policy.lane_change_decision.probabilities(d.u_fixed[free], feats)
+    probs = decision.probabilities(d.u_fixed[free], feats)
     scale = scene.config["replan_interval"] / DECISION_HORIZON_S
     draw = rng.random(len(free))
     left = draw < probs[:, 1] * scale
     right = ~left & (draw < (probs[:, 1] + probs[:, 2]) * scale)
-    go = free[left | right]
-    if len(go):
-        d.intention[go] = np.where(left[left | right], 1, 2)
-        start_lane_changes(scene, go, count_infeasible=False)
-        started = go[d.intention[go] > 0]
+    go = left | right
+    if go.any():
+        rows = free[go]
+        d.intention[rows] = np.where(left[go], 1, 2)
+        scores = decision.gap_scores(d.u_fixed[rows], {k: v[go] for k, v in feats.items()}, d.intention[rows] - 1)
+        critical = decision.critical_quantiles(scores, rng)
+        start_lane_changes(scene, rows, count_infeasible=False)
+        ok = d.intention[rows] > 0
+        started = rows[ok]
+        d.critical_z[started] = critical[ok]
         d.lane_change_active[started] = True
         scene.metrics.decision_lane_changes += len(started)
+
+
+def recheck_decisions(scene: Scene, rows: np.ndarray) -> None:
+    """Lane changes of ``rows`` started by the decision and still short of the lane line re-check their gaps: one
+    that has fallen below the driver's critical gap (drawn at the start) is given up, and the driver is free to
+    decide again (counted as ``decision_aborts``)."""
+    d = scene.drivers
+    under_way = rows[
+        d.lane_change_active[rows] & (np.abs(scene.lane_context.centre_y[rows] - d.intention_start_y[rows]) < 0.5)
+    ]
+    under_way = under_way[np.isfinite(d.critical_z[under_way]).any(1)]  # started by the decision
+    if not len(under_way):
+        return
+    decision = scene.policy.lane_change_decision
+    feats = decision_features(decision_windows(scene, under_way))
+    side = np.where(d.intention_dir_y[under_way] < 0, 0, 1)  # left, right
+    scores = decision.gap_scores(d.u_fixed[under_way], feats, side)
+    give_up = under_way[(scores < d.critical_z[under_way]).any(1)]
+    if len(give_up):
+        d.lane_change_active[give_up] = False
+        d.intention[give_up] = d.baseline[give_up]
+        d.critical_z[give_up] = -np.inf
+        scene.metrics.decision_aborts += len(give_up)
 
 
 def lane_change_process(scene: Scene, rows: np.ndarray, rng: np.random.Generator) -> None:
@@ -122,6 +151,7 @@ def start_lane_changes(scene: Scene, rows: np.ndarray, count_infeasible: bool) -
     else:
         d.intention[rows[~feasible]] = d.baseline[rows[~feasible]]
     ok = rows[feasible]
+    d.critical_z[rows] = -np.inf  # no re-check unless the decision sets one
     d.intention_dir_y[ok] = direction[feasible]
     d.intention_start_y[ok] = centre_y[ok]
     d.lane_change_active[ok] = False
@@ -185,8 +215,10 @@ def gaps_accepted(scene: Scene, rows: np.ndarray) -> np.ndarray:
 def update_gap_acceptance(scene: Scene, rows: np.ndarray) -> None:
     """Changes of ``rows`` waiting for a gap start when it is accepted; a change still short of the lane boundary
     whose gap has closed is given up (the driver steers back and waits for another gap). Under the lane-change
-    decision (``lane_change_model`` "decision") the decision has accepted the gap and nothing is re-checked."""
+    decision (``lane_change_model`` "decision") the decision has accepted the gap; :func:`recheck_decisions`
+    re-checks it against the driver's own critical gaps."""
     if scene.config["lane_change_model"] == "decision":
+        recheck_decisions(scene, rows)
         return
     d = scene.drivers
     pending = rows[(d.intention[rows] > 0) & ~d.lane_change_active[rows]]

@@ -96,6 +96,7 @@ class EpisodeMetrics:
         self.infeasible_intentions = 0
         self.lane_changes_done = 0
         self.decision_lane_changes = 0
+        self.decision_aborts = 0
         self.headway_counts = np.zeros(len(HEADWAY_BINS_S) - 1, dtype=np.int64)
         self.headway_sum = 0.0
         self.headway_n = 0
@@ -147,6 +148,7 @@ class EpisodeMetrics:
             "infeasible_intentions": self.infeasible_intentions,
             "lane_changes_done": self.lane_changes_done,
             "decision_lane_changes": self.decision_lane_changes,
+            "decision_aborts": self.decision_aborts,
             "tae_vehicle_km": self.tae_distance_m / 1000.0,
             "mean_time_headway": self.headway_sum / self.headway_n if self.headway_n else float("nan"),
             "time_headway_samples": self.headway_n,

@@ -162,3 +162,30 @@ def test_the_decision_model_needs_a_checkpoint_that_has_one():
         gym.make("TAE-Stress-v0", config={"lane_change_model": "decision"})
     with pytest.raises(BadInput, match="lane_change_model"):
         gym.make("TAE-Stress-v0", config={"lane_change_model": "mobil"})
+
+
+def test_critical_gaps_are_drawn_below_the_accepted_gaps():
+    u, feats = _scenes(5000, 5)
+    side = np.random.default_rng(6).integers(0, 2, 5000)
+    scores = TRUE.gap_scores(u, feats, side)
+    rows = np.arange(5000)
+    assert np.isposinf(scores[~np.isfinite(feats["front"][rows, side]), 0]).all()
+    z = TRUE.critical_quantiles(scores, np.random.default_rng(7))
+    assert (z <= scores).all()
+    free = np.isposinf(scores[:, 0])
+    assert abs(z[free, 0].mean()) < 0.1 and abs(z[free, 0].std() - 1.0) < 0.1  # no neighbour: the whole normal
+    bolder = TRUE.gap_scores(u - 1.0, feats, side)  # aggressive drivers' critical gaps are smaller
+    has = np.isfinite(scores[:, 0])
+    assert (bolder[has, 0] > scores[has, 0]).all()
+
+
+def test_closed_loop_changes_are_given_up_when_their_gap_closes(tmp_path, monkeypatch):
+    """Every change under way is re-checked at each replan until the line: with every gap scored as closed, each
+    one still short of the line is given up and its driver is free again."""
+    eager = {**TRUE.to_dict(), "b_left": 8.0, "b_right": 8.0, "c_f0": -3.0, "c_r0": -3.0}
+    keen = _checkpoint_with(LaneChangeDecision.from_dict(eager), tmp_path / "keen.safetensors")
+    started = _decision_episode(keen, steps=1)
+    assert started["decision_lane_changes"] >= 3 and started["decision_aborts"] == 0
+    monkeypatch.setattr(LaneChangeDecision, "gap_scores", lambda self, u, feats, side: np.full((len(u), 2), -np.inf))
+    closed = _decision_episode(keen, steps=1)
+    assert closed["decision_aborts"] >= started["decision_lane_changes"] - 2
