@@ -447,7 +447,11 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
     harder than ``imposed_decel_mps2 * (tau_median / tau) ** decel_exponent`` m/s^2 (MOBIL's safety criterion, bolder
     for aggressive drivers: 1 m/s^2 at the median headway, 5.8 at 0.645 times it); a change whose gap closes before it
     reaches the lane boundary is given up; ``imposed_decel_mps2 = 0`` uses the gaps projected over ``horizon_s``
-    at the present speeds instead), reaction_time_s (0 s: a TAE driver who needs emergency braking brakes that many
+    at the present speeds instead), lane_change_model (``"gap_rule"``: the intention rates above and that gap rule;
+    ``"decision"``: the checkpoint's score-conditioned lane-change decision, :mod:`generators.lane_change_decision`,
+    draws each free driver's changes at its score and the neighbouring lanes' gaps, and the driver re-checks its gaps
+    against critical gaps drawn at the start until the lane line; needs a checkpoint trained with
+    ``--lane-change-decision``), reaction_time_s (0 s: a TAE driver who needs emergency braking brakes that many
     seconds after the danger began; the danger ends when the braking needed falls under half the 3 m/s^2 level),
     show_plans, torch_threads (torch and BLAS threads of TAE's inference, 1: set for each inference call and
     restored after, so the process's settings stay as they were; None runs it with them), inference_backend
