@@ -78,30 +78,42 @@ def decision_lane_changes(scene: Scene, free: np.ndarray, rng: np.random.Generat
         ok = d.intention[rows] > 0
         started = rows[ok]
         d.critical_z[started] = critical[ok]
+        d.decided[started] = True
         d.lane_change_active[started] = True
         scene.metrics.decision_lane_changes += len(started)
 
 
-def recheck_decisions(scene: Scene, rows: np.ndarray) -> None:
-    """Lane changes of ``rows`` started by the decision and still short of the lane line re-check their gaps: one
-    that has fallen below the driver's critical gap (drawn at the start) is given up, and the driver is free to
-    decide again (counted as ``decision_aborts``)."""
+def decision_gap_acceptance(scene: Scene, rows: np.ndarray, rng: np.random.Generator) -> None:
+    """Gap acceptance of ``rows`` under the lane-change decision, with its critical-gap model.
+
+    A change waiting for its gap (commanded, or a route change before a lane ends) draws its driver's critical-gap
+    quantiles once from N(0, 1) (``rng``) and starts when both gaps of the target lane exceed them. Every change
+    under way still short of the lane line re-checks its gaps against the same critical gaps (a change the
+    decision started drew them at its start): when a gap falls below them it is given up (``decision_aborts``);
+    the decision's own changes leave the driver free to decide again, the others wait for another gap.
+    """
     d = scene.drivers
+    decision = scene.policy.lane_change_decision
+    pending = rows[(d.intention[rows] > 0) & ~d.lane_change_active[rows]]
+    fresh = pending[np.isnan(d.critical_z[pending, 0])]
+    if len(fresh):
+        d.critical_z[fresh] = rng.standard_normal((len(fresh), 2))
     under_way = rows[
         d.lane_change_active[rows] & (np.abs(scene.lane_context.centre_y[rows] - d.intention_start_y[rows]) < 0.5)
     ]
-    under_way = under_way[np.isfinite(d.critical_z[under_way]).any(1)]  # started by the decision
-    if not len(under_way):
+    check = np.concatenate([pending, under_way])
+    if not len(check):
         return
-    decision = scene.policy.lane_change_decision
-    feats = decision_features(decision_windows(scene, under_way))
-    side = np.where(d.intention_dir_y[under_way] < 0, 0, 1)  # left, right
-    scores = decision.gap_scores(d.u_fixed[under_way], feats, side)
-    give_up = under_way[(scores < d.critical_z[under_way]).any(1)]
+    feats = decision_features(decision_windows(scene, check))
+    side = np.where(d.intention_dir_y[check] < 0, 0, 1)  # left, right
+    accepted = (decision.gap_scores(d.u_fixed[check], feats, side) >= d.critical_z[check]).all(1)
+    d.lane_change_active[pending[accepted[: len(pending)]]] = True
+    give_up = under_way[~accepted[len(pending) :]]
     if len(give_up):
         d.lane_change_active[give_up] = False
-        d.intention[give_up] = d.baseline[give_up]
-        d.critical_z[give_up] = -np.inf
+        free_again = give_up[d.decided[give_up]]
+        d.intention[free_again] = d.baseline[free_again]
+        d.decided[free_again] = False
         scene.metrics.decision_aborts += len(give_up)
 
 
@@ -151,7 +163,8 @@ def start_lane_changes(scene: Scene, rows: np.ndarray, count_infeasible: bool) -
     else:
         d.intention[rows[~feasible]] = d.baseline[rows[~feasible]]
     ok = rows[feasible]
-    d.critical_z[rows] = -np.inf  # no re-check unless the decision sets one
+    d.critical_z[rows] = np.nan  # drawn when the gap acceptance first checks the change
+    d.decided[rows] = False
     d.intention_dir_y[ok] = direction[feasible]
     d.intention_start_y[ok] = centre_y[ok]
     d.lane_change_active[ok] = False
@@ -212,13 +225,13 @@ def gaps_accepted(scene: Scene, rows: np.ndarray) -> np.ndarray:
     return (front >= need_front) & (rear >= need_rear)
 
 
-def update_gap_acceptance(scene: Scene, rows: np.ndarray) -> None:
+def update_gap_acceptance(scene: Scene, rows: np.ndarray, rng: np.random.Generator) -> None:
     """Changes of ``rows`` waiting for a gap start when it is accepted; a change still short of the lane boundary
     whose gap has closed is given up (the driver steers back and waits for another gap). Under the lane-change
-    decision (``lane_change_model`` "decision") the decision has accepted the gap; :func:`recheck_decisions`
-    re-checks it against the driver's own critical gaps."""
+    decision (``lane_change_model`` "decision"), :func:`decision_gap_acceptance` decides with the decision's
+    critical gaps (``rng`` draws them)."""
     if scene.config["lane_change_model"] == "decision":
-        recheck_decisions(scene, rows)
+        decision_gap_acceptance(scene, rows, rng)
         return
     d = scene.drivers
     pending = rows[(d.intention[rows] > 0) & ~d.lane_change_active[rows]]

@@ -29,7 +29,7 @@ def replan(scene: Scene, rng: np.random.Generator) -> None:
     if not len(rows):
         return
     lane_changes.lane_change_process(scene, rows, rng)
-    lane_changes.update_gap_acceptance(scene, rows)
+    lane_changes.update_gap_acceptance(scene, rows, rng)
     commanded = d.intention[rows]
     # free rows and changes still waiting for their gap decode as keep
     model_intention = np.where(((commanded > 0) & ~d.lane_change_active[rows]) | (commanded < 0), 0, commanded)

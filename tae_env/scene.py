@@ -40,8 +40,9 @@ class DriverState:
         intention_dir_y: lateral direction of a lane change (-1 left, +1 right).
         intention_start_y: lane-centre y (m) where the lane change began.
         lane_change_active: the change found its gap and is under way.
-        critical_z: [N, 2] critical-gap quantiles (front, rear) of a lane change started by TAE's lane-change
-            decision, re-checked until the line is crossed (see :func:`tae_env.lane_changes.recheck_decisions`).
+        critical_z: [N, 2] critical-gap quantiles (front, rear) of each row's lane change under TAE's lane-change
+            decision (NaN = not drawn yet; see :func:`tae_env.lane_changes.decision_gap_acceptance`).
+        decided: the row's lane change was started by TAE's lane-change decision.
         v_desired: desired speed (m/s) decoded at reset and kept for the episode (NaN = TAE's decoded value).
         change_probs: [N, 3] TAE's calibrated 5 s intention probabilities (keep, left, right) of the last replan.
         danger_since: time (s) at which each driver's emergency began (inf = none).
@@ -60,6 +61,7 @@ class DriverState:
     intention_start_y: np.ndarray
     lane_change_active: np.ndarray
     critical_z: np.ndarray
+    decided: np.ndarray
     v_desired: np.ndarray
     change_probs: np.ndarray
     danger_since: np.ndarray
@@ -82,7 +84,8 @@ class DriverState:
             intention_dir_y=np.zeros(n),
             intention_start_y=np.zeros(n),
             lane_change_active=np.zeros(n, dtype=bool),
-            critical_z=np.full((n, 2), -np.inf),
+            critical_z=np.full((n, 2), np.nan),
+            decided=np.zeros(n, dtype=bool),
             v_desired=np.full(n, np.nan),
             change_probs=change_probs,
             danger_since=np.full(n, np.inf),

@@ -124,12 +124,14 @@ def _checkpoint_with(decision: LaneChangeDecision, path) -> str:
     return str(path)
 
 
-def _decision_episode(checkpoint: str, steps: int, seed: int = 0) -> dict:
+def _decision_episode(checkpoint: str, steps: int, seed: int = 0, behavior: dict | None = None) -> dict:
     import gymnasium as gym
 
     import tae_env  # noqa: F401 (registers the envs)
 
     config = {"checkpoint": checkpoint, "lane_change_model": "decision", "vehicles_count": 20, "duration": 40.0}
+    if behavior is not None:
+        config["behavior"] = behavior
     env = gym.make("TAE-Stress-v0", config=config)
     env.reset(seed=seed)
     for _ in range(steps):
@@ -189,3 +191,19 @@ def test_closed_loop_changes_are_given_up_when_their_gap_closes(tmp_path, monkey
     monkeypatch.setattr(LaneChangeDecision, "gap_scores", lambda self, u, feats, side: np.full((len(u), 2), -np.inf))
     closed = _decision_episode(keen, steps=1)
     assert closed["decision_aborts"] >= started["decision_lane_changes"] - 2
+
+
+def test_commanded_lane_changes_wait_for_the_decisions_critical_gaps(tmp_path):
+    """Under the decision, a commanded change starts once the target lane's gaps exceed the driver's critical gaps:
+    with the fitted-scale critical gaps they are done; with critical gaps of kilometres none starts."""
+    never = {**TRUE.to_dict(), "b_left": -40.0, "b_right": -40.0}
+    huge = {**never, "c_f0": 9.0, "c_r0": 9.0, "ln_s_f": -3.0, "ln_s_r": -3.0}
+    left = {"program": "sweep", "offset": 0.0, "intention": "left"}
+    usual = _decision_episode(
+        _checkpoint_with(LaneChangeDecision.from_dict(never), tmp_path / "a.safetensors"), 8, 0, left
+    )
+    blocked = _decision_episode(
+        _checkpoint_with(LaneChangeDecision.from_dict(huge), tmp_path / "b.safetensors"), 8, 0, left
+    )
+    assert usual["decision_lane_changes"] == 0 and usual["lane_changes_done"] >= 3
+    assert blocked["lane_changes_done"] == 0
