@@ -7,9 +7,13 @@ Two implementations of one law, one per use:
 - :func:`follow_leader`, a numba kernel in float64 (inference): :func:`car_following_rollout` with
   ``rollout="numba"`` runs it on torch tensors, and :mod:`generators.cpu_inference` runs it inside its decoder.
 
-Every option of the law (braking relaxation cap, braking urgency, velocity-difference term) is implemented in both
-and nowhere else; the parity test (``tests/test_car_following.py``) checks that they agree and that each option
-changes both.
+Every option of the law (braking relaxation cap, braking urgency, velocity-difference term, relaxation cap relative
+to the headway, approach speed) is implemented in both and nowhere else; the parity test
+(``tests/test_car_following.py``) checks that they agree and that each option changes both.
+
+The headway options (``relax_headway_ratio``, ``approach_speed_mps``) keep the linear analysis below: the
+relaxation cap only sets which ``k`` the gain sees, and the approach speed only raises the speed cap above the
+leader's speed, so steady following stays in the following regime (``gap / tau < cap``) and keeps headway tau.
 
 String stability (``velocity_difference``). Linearized about steady following (speed V, gap V tau) in the
 following regime, the law is ``a = k (gap / tau - v) + lam (v_lead - v)`` with ``k = 1 / relax`` and ``lam`` the
@@ -66,19 +70,27 @@ def substeps(steps: int, substep_s: float = SUBSTEP_S) -> tuple[int, float]:
 @numba.njit(cache=True)  # IEEE arithmetic, no fastmath: the float64 operations in the order written
 def follow_leader(
     v_now, gap, lead_speed, tau, v_desired, relax, brake_relax, n_sub, h, min_gap_m, urgency_power,
-    velocity_difference, coarse,
+    velocity_difference, relax_ratio, approach_speed, coarse,
 ):  # pragma: no cover - compiled  # fmt: skip
     """One follower's positions ``coarse`` [n_sub + 1] (m from now, at 0, h, 2h, ... s) under the law of
     :func:`car_following_rollout` (all arguments scalars: speeds m/s, gap m, times s; ``velocity_difference``
-    bool)."""
+    bool; ``relax_ratio`` and ``approach_speed`` 0 = off)."""
     v = max(v_now, 0.0)
     lead_step = lead_speed * h
-    behind_leader = velocity_difference and gap < NO_LEADER_GAP_M
+    has_leader = gap < NO_LEADER_GAP_M
+    behind_leader = velocity_difference and has_leader
+    if relax_ratio > 0:
+        relax_cap = max(relax_ratio * tau, h)
+        relax = min(relax, relax_cap)
+        brake_relax = min(brake_relax, relax_cap)
+    speed_cap = v_desired
+    if approach_speed > 0 and has_leader:
+        speed_cap = max(v_desired, lead_speed + approach_speed)
     x = 0.0
     coarse[0] = 0.0
     for i in range(n_sub):
         follow = max(gap, min_gap_m) / tau
-        v_opt = min(v_desired, follow)
+        v_opt = min(speed_cap, follow)
         dv = v_opt - v
         if dv > 0:
             relax_now = relax
@@ -87,7 +99,7 @@ def follow_leader(
         else:
             relax_now = brake_relax
         acc = dv / relax_now
-        if behind_leader and follow < v_desired:
+        if behind_leader and follow < speed_cap:
             half_rate = 0.5 / relax_now
             gain = min(max(STRING_MARGIN / tau - half_rate, 0.0), 1.0 / h - half_rate)
             acc = acc + gain * (lead_speed - v)
@@ -117,7 +129,7 @@ def sample_times(steps, n_sub, h):  # pragma: no cover - compiled
 @numba.njit(cache=True)
 def follow_leaders(
     v_now, gap, lead_speed, tau, v_desired, relax, brake_relax, steps, n_sub, h, min_gap_m, urgency_power,
-    velocity_difference,
+    velocity_difference, relax_ratio, approach_speed,
 ):  # pragma: no cover - compiled  # fmt: skip
     """:func:`follow_leader` for B followers (float64 arrays [B]) sampled every 0.1 s -> positions [B, steps] (m)."""
     b_count = v_now.shape[0]
@@ -127,7 +139,7 @@ def follow_leaders(
     for b in range(b_count):
         follow_leader(
             v_now[b], gap[b], lead_speed[b], tau[b], v_desired[b], relax[b], brake_relax[b], n_sub, h, min_gap_m,
-            urgency_power, velocity_difference, coarse,
+            urgency_power, velocity_difference, relax_ratio, approach_speed, coarse,
         )  # fmt: skip
         for j in range(steps):
             k = lo[j]
@@ -148,6 +160,8 @@ def car_following_rollout(
     braking_relax_s: float = 0.0,
     braking_urgency_power: float = 0.0,
     velocity_difference: bool = False,
+    relax_headway_ratio: float = 0.0,
+    approach_speed_mps: float = 0.0,
     rollout: str = "torch",
 ) -> torch.Tensor:
     """Longitudinal positions [B, steps] (m from now, every 0.1 s) of a follower under an optimal-velocity law.
@@ -159,7 +173,12 @@ def car_following_rollout(
     times ``(v_target / v) ** braking_urgency_power`` (0 = off). With ``velocity_difference``, behind a leader
     (``gap_now < NO_LEADER_GAP_M``) and while following binds (``gap / tau < v_desired``), the acceleration also
     has ``lam * (lead_speed - v)`` with the string-stabilizing gain ``lam`` of the module docstring (1/s), which
-    vanishes in steady following; off = the plain optimal-velocity law. The leader keeps its speed. Integrated with
+    vanishes in steady following; off = the plain optimal-velocity law. With ``relax_headway_ratio`` c > 0 both
+    relaxation times are at most ``c * tau`` (at least one substep), so a driver commanded a short headway also
+    responds fast enough to reach it within the horizon (0 = off). With ``approach_speed_mps`` A > 0, behind a
+    leader the target speed is ``min(max(v_desired, lead_speed + A), gap / tau)``: a follower closes up to its
+    headway at up to A m/s faster than its leader whatever its decoded desired speed (0 = off). The leader keeps
+    its speed. Integrated with
     ``substep_s`` steps (semi-implicit in v, exact positions for piecewise-constant acceleration) and sampled at
     0.1 s by linear interpolation. Inputs are [B] (speeds m/s, gap m, times s).
 
@@ -183,16 +202,26 @@ def car_following_rollout(
             float(min_gap_m),
             float(braking_urgency_power),
             bool(velocity_difference),
+            float(relax_headway_ratio),
+            float(approach_speed_mps),
         )
         return torch.as_tensor(out, dtype=v_now.dtype, device=v_now.device)
+    if relax_headway_ratio > 0:
+        relax_cap = (relax_headway_ratio * tau).clamp(min=h)
+        relax = torch.minimum(relax, relax_cap)
+        brake_relax = torch.minimum(brake_relax, relax_cap)
     v = v_now.clamp(min=0.0)
     gap = gap_now
-    behind_leader = gap_now < NO_LEADER_GAP_M if velocity_difference else None
+    has_leader = gap_now < NO_LEADER_GAP_M
+    behind_leader = has_leader if velocity_difference else None
+    speed_cap = v_desired
+    if approach_speed_mps > 0:
+        speed_cap = torch.where(has_leader, torch.maximum(v_desired, lead_speed + approach_speed_mps), v_desired)
     x = torch.zeros_like(v_now)
     xs = [x]
     for _ in range(n_sub):
         follow = gap.clamp(min=min_gap_m) / tau
-        v_opt = torch.minimum(v_desired, follow)
+        v_opt = torch.minimum(speed_cap, follow)
         dv = v_opt - v
         braking = brake_relax
         if braking_urgency_power > 0:
@@ -203,7 +232,7 @@ def car_following_rollout(
         if velocity_difference:
             half_rate = 0.5 / relax_now
             gain = torch.minimum((STRING_MARGIN / tau - half_rate).clamp(min=0.0), 1.0 / h - half_rate)
-            acc = acc + torch.where(behind_leader & (follow < v_desired), gain, 0.0) * (lead_speed - v)
+            acc = acc + torch.where(behind_leader & (follow < speed_cap), gain, 0.0) * (lead_speed - v)
         acc = torch.where(acc > 0, 3.0 * torch.tanh(acc / 3.0), 8.0 * torch.tanh(acc / 8.0))  # soft limits, m/s^2
         v_next = (v + acc * h).clamp(min=0.0)
         step = 0.5 * (v + v_next) * h

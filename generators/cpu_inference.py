@@ -161,6 +161,8 @@ class CpuTAE:
         self.braking_relax = float(cfg.braking_relax_s)
         self.urgency_power = float(cfg.braking_urgency_power)
         self.velocity_difference = bool(cfg.velocity_difference)
+        self.relax_ratio = float(cfg.relax_headway_ratio)
+        self.approach_speed = float(cfg.approach_speed_mps)
         self._buffers: dict[tuple[int, int], tuple[np.ndarray, ...]] = {}
 
     def _cnn(self, v: int, h: int) -> tuple:
@@ -321,4 +323,6 @@ class CpuTAE:
             self.braking_relax,
             self.urgency_power,
             self.velocity_difference,
+            self.relax_ratio,
+            self.approach_speed,
         )

@@ -424,6 +424,8 @@ def decode_plans(
     braking_relax,
     urgency_power,
     velocity_difference,
+    relax_ratio,
+    approach_speed,
 ):  # pragma: no cover - compiled
     """Behavior latents, decoder layers and the car-following rollout -> (plans [B, F, 2] in the frame of
     ``origin`` [B, 2] (m), desired speeds [B] (m/s), finite [B] bool); see
@@ -459,7 +461,7 @@ def decode_plans(
         tau = np.float64(np.exp(np.float32(mu) + np.float32(sigma) * u[b]))
         _follow_leader(
             np.float64(lead[b, 3]), np.float64(lead[b, 0]), np.float64(lead[b, 1]), tau, np.float64(vd), relax,
-            brake_relax, n_sub, h, MIN_GAP_M, urgency_power, velocity_difference, coarse,
+            brake_relax, n_sub, h, MIN_GAP_M, urgency_power, velocity_difference, relax_ratio, approach_speed, coarse,
         )  # fmt: skip
         ox = origin[b, 0]
         oy = origin[b, 1]

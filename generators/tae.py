@@ -109,6 +109,14 @@ class TAEConfig:
             :mod:`generators.car_following`); steady following keeps time headway tau, and free flow and no leader
             are unchanged. Off = the plain optimal-velocity law, unstable when the relaxation time exceeds tau / 2
             (as in checkpoints of 0.3.0 and before).
+        relax_headway_ratio: the rollout's relaxation times (accelerating and braking) are at most this multiple of
+            tau (at least one substep), so a driver commanded a short headway also responds fast enough to reach it
+            (the learned relaxation times run to 1.6 tau at +1.5 sigma); 0 = off (as in checkpoints of 0.3.0 and
+            before), else within [0.1, 2].
+        approach_speed_mps: behind a leader the rollout's target speed is at least the leader's speed plus this
+            (m/s), capped by ``gap / tau`` as ever, so a follower commanded a shorter headway than it keeps closes up
+            to it whatever its decoded desired speed (the prediction loss pulls that to the present speed); 0 = off
+            (as in checkpoints of 0.3.0 and before), else within (0, 15].
         intention_headway_input: the intention head also sees the aggressiveness score u (one linear layer over the
             encoder trunk's output and u), so a commanded score changes the intention probabilities
             (:meth:`TAE.intention_logits`); off as in checkpoints of 0.3.0 and before.
@@ -174,6 +182,25 @@ class TAEConfig:
             "string-stable for every headway and relaxation time (default off: the plain optimal-velocity law)",
         },
     )
+    relax_headway_ratio: float = field(
+        default=0.0,
+        metadata={
+            "flag": "--relax-headway-ratio",
+            "metavar": "C",
+            "help": "cap the car-following relaxation times at C times the headway tau, so a commanded short "
+            "headway is reached within the horizon (default 0: off; else 0.1 to 2)",
+        },
+    )
+    approach_speed_mps: float = field(
+        default=0.0,
+        metadata={
+            "flag": "--approach-speed",
+            "metavar": "MPS",
+            "help": "behind a leader, the car-following target speed is at least the leader's speed plus MPS m/s "
+            "(still capped by gap / headway), so a follower closes up to a commanded headway (default 0: off; else "
+            "up to 15)",
+        },
+    )
     intention_headway_input: bool = field(
         default=False,
         metadata={
@@ -226,6 +253,14 @@ class TAEConfig:
         if not (isinstance(power, int | float) and 0.0 <= power <= 4.0):
             raise ValueError(f"braking_urgency_power must be 0 (off) or within (0, 4], got {power!r}")
         object.__setattr__(self, "braking_urgency_power", float(power))
+        ratio = self.relax_headway_ratio
+        if not (isinstance(ratio, int | float) and (ratio == 0 or 0.1 <= ratio <= 2.0)):
+            raise ValueError(f"relax_headway_ratio must be 0 (off) or within [0.1, 2], got {ratio!r}")
+        object.__setattr__(self, "relax_headway_ratio", float(ratio))
+        approach = self.approach_speed_mps
+        if not (isinstance(approach, int | float) and 0.0 <= approach <= 15.0):
+            raise ValueError(f"approach_speed_mps must be 0 (off) or within (0, 15] m/s, got {approach!r}")
+        object.__setattr__(self, "approach_speed_mps", float(approach))
         for name in ("velocity_difference", "intention_headway_input", "lane_kinematics_input"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
@@ -407,6 +442,8 @@ class TAE(nn.Module):
             braking_relax_s=cfg.braking_relax_s,
             braking_urgency_power=cfg.braking_urgency_power,
             velocity_difference=cfg.velocity_difference,
+            relax_headway_ratio=cfg.relax_headway_ratio,
+            approach_speed_mps=cfg.approach_speed_mps,
             rollout=rollout,
         )
         return torch.stack([long, lat], dim=-1) + res, v_desired

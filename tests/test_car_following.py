@@ -20,6 +20,7 @@ import torch
 
 from generators.car_following import STRING_MARGIN, car_following_rollout
 from generators.cpu_inference import CpuTAE
+from generators.knob_authority import REACHABLE_ACCEL_MPS2, required_acceleration
 from generators.tae import NO_LEADER_GAP_M, TAE, TAEConfig, encode_lane_graph, scene_context
 from tests.test_cpu_inference import random_scene
 
@@ -31,6 +32,8 @@ OPTION_CHANGES = {
     "braking_relax_s": 0.6,
     "braking_urgency_power": 2.0,
     "velocity_difference": True,
+    "relax_headway_ratio": 0.5,
+    "approach_speed_mps": 6.0,
     "agg_mu": 0.6,
     "agg_sigma": 0.6,
     "decoder_headway_input": True,
@@ -139,8 +142,15 @@ def _double(model: TAE) -> TAE:
             decoder_headway_input=True,
             velocity_difference=True,
         ),
+        TAEConfig(
+            braking_urgency_power=1.0,
+            decoder_headway_input=True,
+            velocity_difference=True,
+            relax_headway_ratio=0.5,
+            approach_speed_mps=6.0,
+        ),
     ],
-    ids=["default", *OPTION_CHANGES, "combined", "combined_velocity_difference"],
+    ids=["default", *OPTION_CHANGES, "combined", "combined_velocity_difference", "combined_headway_options"],
 )
 def test_rollout_implementations_agree(cfg):
     plans = _plans(_model(cfg))
@@ -179,6 +189,8 @@ def test_numba_rollout_reads_every_rollout_option():
         "braking_relax_s": 0.0,
         "braking_urgency_power": 0.0,
         "velocity_difference": False,
+        "relax_headway_ratio": 0.0,
+        "approach_speed_mps": 0.0,
     }
     changes = {
         "min_gap_m": 12.0,
@@ -186,6 +198,8 @@ def test_numba_rollout_reads_every_rollout_option():
         "braking_relax_s": 0.6,
         "braking_urgency_power": 1.5,
         "velocity_difference": True,
+        "relax_headway_ratio": 0.5,
+        "approach_speed_mps": 6.0,
     }
     signature = inspect.signature(car_following_rollout).parameters
     assert set(changes) == {k for k, p in signature.items() if p.default is not p.empty and k != "rollout"}
@@ -247,6 +261,72 @@ def test_velocity_difference_keeps_free_flow_no_leader_and_steady_following(brak
     early = term["torch"][unstable, 9] < plain["torch"][unstable, 9]  # at 1 s: it brakes sooner for the slower leader
     assert bool(early.all())
     assert float(moved[~unstable].max()) <= ATOL_F64_M
+
+
+def _closing_in(n: int = 300, seed: int = 4) -> tuple[torch.Tensor, ...]:
+    """Followers at their leader's speed with gaps of 1.2 to 2 times the headway tau (float64 [n] each): speed,
+    gap, leader speed, tau, a desired speed just above the present speed, and slow relaxation times (2 to 5 s)."""
+    rng = np.random.default_rng(seed)
+    tau = torch.tensor(rng.uniform(0.8, 2.5, n))
+    v = torch.tensor(rng.uniform(15.0, 30.0, n))
+    gap = v * tau * torch.tensor(rng.uniform(1.2, 2.0, n))
+    return v, gap, v.clone(), tau, v + 1.0, torch.tensor(rng.uniform(2.0, 5.0, n))
+
+
+def _headway_at_3s(x: torch.Tensor, gap: torch.Tensor, lead: torch.Tensor) -> torch.Tensor:
+    """Time headway (s) [n] after 3 s of positions x [n, 30] (m) behind a leader at constant speed."""
+    return (gap + 3.0 * lead - x[:, -1]) / ((x[:, -1] - x[:, -2]) / 0.1)
+
+
+@pytest.mark.parametrize("velocity_difference", [False, True])
+def test_the_headway_options_close_up_to_a_shorter_headway(velocity_difference):
+    """A follower kept further back than tau by a desired speed just above its own (how the decoder learns it)
+    and a slow relaxation: the approach speed lets it close up, the relaxation cap makes it get there within 3 s;
+    neither changes a follower without a leader, nor the plans when off (0)."""
+    v, gap, lead, tau, vd, relax = _closing_in()
+    run = {
+        name: _both(v, gap, lead, tau, vd, relax, 30, velocity_difference=velocity_difference, **kw)["torch"]
+        for name, kw in {
+            "off": {},
+            "zeros": {"relax_headway_ratio": 0.0, "approach_speed_mps": 0.0},
+            "approach": {"approach_speed_mps": 6.0},
+            "both": {"approach_speed_mps": 6.0, "relax_headway_ratio": 0.5},
+        }.items()
+    }
+    assert torch.equal(run["zeros"], run["off"])
+    lo, hi = REACHABLE_ACCEL_MPS2  # followers that can reach tau in 3 s, as the knob's authority counts them
+    accel = required_acceleration(gap, lead, v, tau, 3.0)
+    reach = (accel >= lo) & (accel <= hi)
+    assert 50 < int(reach.sum()) < len(v)
+    error = {k: (_headway_at_3s(x, gap, lead) / tau - 1.0).abs()[reach] for k, x in run.items()}
+    assert float((error["off"] <= 0.15).float().mean()) < 0.1  # the desired speed holds it back
+    assert float(error["approach"].median()) < float(error["off"].median())
+    assert float((error["both"] <= 0.15).float().mean()) > 0.95
+    # the relaxation cap alone shortens the relaxation times above c tau: a follower at headway tau behind a leader
+    # 3 m/s slower responds differently (under the plain law: brakes sooner; the velocity-difference term's gain
+    # falls as the relaxation rate rises, so there it first brakes less) and the others keep their plans
+    steady, slower = v * tau, lead - 3.0
+    options = {"velocity_difference": velocity_difference}
+    capped = _both(v, steady, slower, tau, vd, relax, 30, **options, relax_headway_ratio=0.5)["torch"]
+    plain = _both(v, steady, slower, tau, vd, relax, 30, **options)["torch"]
+    slow = relax > 0.5 * tau
+    assert 50 < int(slow.sum()) <= len(v)
+    assert bool(((capped - plain).abs().amax(dim=1)[slow] > 1e-3).all())
+    if not velocity_difference:
+        assert bool((capped[slow, 9] < plain[slow, 9] - 1e-3).all())
+    keep = _closing_in(seed=5)
+    fast_relax = 0.4 * keep[3]  # below c tau throughout
+    torch.testing.assert_close(
+        _both(*keep[:5], fast_relax, 30, **options, relax_headway_ratio=0.5)["torch"],
+        _both(*keep[:5], fast_relax, 30, **options)["torch"],
+        rtol=0,
+        atol=0,
+    )
+    # no leader: the approach speed does not apply
+    none = torch.full_like(gap, NO_LEADER_GAP_M), torch.zeros_like(lead)
+    alone = _both(v, *none, tau, vd, relax, 30, velocity_difference=velocity_difference, approach_speed_mps=6.0)
+    plain = _both(v, *none, tau, vd, relax, 30, velocity_difference=velocity_difference)
+    torch.testing.assert_close(alone["torch"], plain["torch"], rtol=0, atol=0)
 
 
 def test_unknown_rollout_is_refused_with_the_choices():

@@ -55,6 +55,15 @@ BRAKING = {
     "urgency_1": {"braking_urgency_power": 1.0},
     "brake_0.6_urgency_2": {"braking_relax_s": 0.6, "braking_urgency_power": 2.0},
 }
+#: The headway options of the rollout (with the bundled recipe's braking urgency), each run with the desired
+#: speed above the platoon's and with one just above it (how the decoder learns it, where the approach speed binds).
+HEADWAY_OPTIONS = {
+    "relax_ratio_0.5": {"relax_headway_ratio": 0.5, "braking_urgency_power": 1.0},
+    "approach_6": {"approach_speed_mps": 6.0, "braking_urgency_power": 1.0},
+    "both": {"relax_headway_ratio": 0.5, "approach_speed_mps": 6.0, "braking_urgency_power": 1.0},
+    "both_ratio_1": {"relax_headway_ratio": 1.0, "approach_speed_mps": 6.0, "braking_urgency_power": 1.0},
+}
+DESIRED_MPS = (V_DESIRED_MPS, V_EQ_MPS + 1.0)
 CASES = list(itertools.product(PRIORS, SCORES, RELAX_S))
 
 
@@ -77,15 +86,17 @@ def platoon_dips(
     velocity_difference: bool,
     braking: dict | None = None,
     drop_mps: float = DROP_MPS,
+    desired_mps: float = V_DESIRED_MPS,
 ) -> np.ndarray:
-    """Speed dips [P, PLATOON] (m/s) of P platoons at once (tau [P] s, relax [P] s), followers in order."""
+    """Speed dips [P, PLATOON] (m/s) of P platoons at once (tau [P] s, relax [P] s), followers in order;
+    ``braking``: further keywords of the rollout."""
     p = len(tau)
     dt = DT_S if mode == "replan" else SUBSTEP_S
     steps = 3  # a 0.3 s plan: one substep, the same as the first of a 3 s plan's
     t_end = 20.0 + PLATOON * (1.5 * float(np.max(tau)) + float(np.max(relax)))  # the last dip is over by then
     taus = torch.tensor(np.repeat(tau, PLATOON))
     relaxes = torch.tensor(np.repeat(relax, PLATOON))
-    desired = torch.full((p * PLATOON,), V_DESIRED_MPS, dtype=torch.float64)
+    desired = torch.full((p * PLATOON,), desired_mps, dtype=torch.float64)
     x = -np.arange(PLATOON + 1)[None, :] * V_EQ_MPS * tau[:, None]  # [P, 1 + PLATOON]; column 0 is the leader
     v = np.full_like(x, V_EQ_MPS)
     v_min = v[:, 1:].copy()
@@ -108,11 +119,15 @@ def platoon_dips(
 
 
 @functools.cache
-def _all_dips(mode: str, velocity_difference: bool, braking: str) -> dict[tuple, np.ndarray]:
-    """The dips of every case of ``CASES``, from one batched simulation."""
+def _all_dips(
+    mode: str, velocity_difference: bool, braking: str, desired_mps: float = V_DESIRED_MPS
+) -> dict[tuple, np.ndarray]:
+    """The dips of every case of ``CASES``, from one batched simulation; ``braking`` names an entry of
+    ``BRAKING`` or ``HEADWAY_OPTIONS``."""
     tau = np.array([headway(prior, score) for prior, score, _ in CASES])
     relax = np.array([r for *_, r in CASES])
-    dips = platoon_dips(tau, relax, mode, velocity_difference, BRAKING[braking])
+    options = {**BRAKING, **HEADWAY_OPTIONS}[braking]
+    dips = platoon_dips(tau, relax, mode, velocity_difference, options, desired_mps=desired_mps)
     return dict(zip(CASES, dips, strict=True))
 
 
@@ -148,6 +163,18 @@ def test_the_braking_options_keep_it_stable(mode, braking):
     assert not failures, f"{len(failures)} of {len(dips)} platoons amplify, e.g. {next(iter(failures.items()))}"
 
 
+@pytest.mark.parametrize("desired", DESIRED_MPS)
+@pytest.mark.parametrize("option", list(HEADWAY_OPTIONS))
+@pytest.mark.parametrize("mode", MODES)
+def test_the_headway_options_keep_it_stable(mode, option, desired):
+    """The relaxation cap and the approach speed keep every platoon of ``CASES`` (scores -3, 0, +1.5, +3) from
+    amplifying the dip, with the velocity-difference term."""
+    dips = _all_dips(mode, True, option, desired)
+    failures = {case: growth(d) for case, d in dips.items() if growth(d) is not None}
+    assert not failures, f"{len(failures)} of {len(dips)} platoons amplify, e.g. {next(iter(failures.items()))}"
+    assert max(float(d[0]) for d in dips.values()) <= DROP_MPS + TOLERANCE_MPS
+
+
 @pytest.mark.parametrize("mode", MODES)
 def test_the_plain_law_amplifies_where_relax_exceeds_half_tau(mode):
     """The optimal-velocity law alone fails the same test where its relaxation time is well above tau / 2 (so the
@@ -164,9 +191,9 @@ def test_the_plain_law_amplifies_where_relax_exceeds_half_tau(mode):
 def test_steady_following_stays_steady():
     """Without a speed drop every platoon keeps speed V_EQ_MPS and headway tau: the term adds no drift."""
     tau = np.array([headway(prior, score) for prior, score in itertools.product(PRIORS, SCORES)])
-    for mode in MODES:
-        dips = platoon_dips(tau, np.full_like(tau, 5.0), mode, True, drop_mps=0.0)
-        assert np.abs(dips).max() < 1e-9
+    for mode, options in itertools.product(MODES, [{}, *HEADWAY_OPTIONS.values()]):
+        dips = platoon_dips(tau, np.full_like(tau, 5.0), mode, True, options, drop_mps=0.0)
+        assert np.abs(dips).max() < 1e-9, options
 
 
 def main() -> None:
