@@ -34,6 +34,7 @@ from torch.nn import functional as fnn
 from generators import __version__
 from generators.epoch_selection import SELECTIONS, EpochSelector
 from generators.errors import BadInput
+from generators.intention_forcing import cue_free_decoding
 from generators.intention_metrics import classification_report
 from generators.latent_sets import (
     candidate_latents,
@@ -75,6 +76,12 @@ class TrainConfig:
             0 keeps them constant.
         teacher_forcing: share of labelled windows decoded with their labels instead of the encoder's behavior
             latents (the rest teach the decoder to predict from what the encoder infers).
+        intention_cue_dropout: share of the intention-labelled windows (every class alike) decoded from their
+            history without its lateral motion and with their intention label
+            (:func:`generators.intention_forcing.cue_free_decoding`), so a lane change must be read from z_int
+            rather than from the approach drift; 0 (default) = off.
+        lane_change_pred_weight: weight of the left / right labelled windows in the prediction loss (the others
+            weigh 1); 1 (default) = the plain mean.
         intention_weights: class weights of the intention cross-entropy, from the prior's class frequencies f:
             "sqrt" (f^-1/2, normalized) or "inverse" (f^-1: balanced).
         seed: seed of initialization, shuffling and prior sampling.
@@ -136,6 +143,8 @@ class TrainConfig:
             "(default 1; the rest teach the decoder to predict from what the encoder infers)"
         },
     )
+    intention_cue_dropout: float = 0.0
+    lane_change_pred_weight: float = 1.0
     intention_weights: str = field(
         default="sqrt",
         metadata={
@@ -171,6 +180,10 @@ class TrainConfig:
             raise BadInput(f"diversity_weight must be >= 0, got {self.diversity_weight!r}")
         if not 0.0 <= self.teacher_forcing <= 1.0:
             raise BadInput(f"teacher_forcing must be within [0, 1], got {self.teacher_forcing!r}")
+        if not 0.0 <= self.intention_cue_dropout <= 1.0:
+            raise BadInput(f"intention_cue_dropout must be within [0, 1], got {self.intention_cue_dropout!r}")
+        if not self.lane_change_pred_weight > 0:
+            raise BadInput(f"lane_change_pred_weight must be > 0, got {self.lane_change_pred_weight!r}")
         if not 0 <= self.diversity_epochs <= self.epochs:
             raise BadInput(f"diversity_epochs must be within [0, epochs={self.epochs}], got {self.diversity_epochs}")
         if not (isinstance(self.polish_epochs, int) and 0 <= self.polish_epochs <= self.epochs - self.diversity_epochs):
@@ -333,7 +346,17 @@ class TAETrainer:
                 "z_gauss": out["z_gauss"],
             }
         traj = m.decode(z_dec, out["x"], out["lead"])
-        loss_pred = fnn.smooth_l1_loss(traj, fut)
+        if cfg.intention_cue_dropout > 0 and not m.vanilla:  # generators.intention_forcing
+            rows = (has_int & (torch.rand(n, generator=self.generator) < cfg.intention_cue_dropout)).nonzero()[:, 0]
+            if rows.numel():
+                sub = {k: v[rows] for k, v in inputs.items()}
+                cue_free = cue_free_decoding(m, sub, int_label[rows], u_all[rows], has_hw[rows])
+                traj = traj.index_put((rows,), cue_free)
+        if cfg.lane_change_pred_weight == 1.0:
+            loss_pred = fnn.smooth_l1_loss(traj, fut)
+        else:
+            w = torch.where(int_label > 0, cfg.lane_change_pred_weight, 1.0)
+            loss_pred = (fnn.smooth_l1_loss(traj, fut, reduction="none").mean((1, 2)) * w).sum() / w.sum()
         loss_div = torch.zeros(())
         loss_cls = torch.zeros(())
         if diversity:
