@@ -6,7 +6,9 @@ encoder G; (2) the discrimination loss of eq. (dis) updates the three discrimina
 intention with inverse-square-root class weights, squared error on the standardized log headway) updates the
 feature extractor and G; (4) the smooth-L1 prediction loss over all 30 steps updates F, G and the decoder R;
 a share ``teacher_forcing`` of the labelled windows is decoded with the labels in place of the encoder's behavior
-latents, so the decoder learns what each intention and headway look like.
+latents, so the decoder learns what each intention and headway look like. Two options (off by default) make it
+execute an intention it is given (:mod:`generators.intention_forcing`): a share of the labelled windows decoded from
+a history without lateral motion (``intention_cue_dropout``), and a weight on the lane-change windows' prediction loss.
 In the diversity stage (``diversity_epochs`` epochs, the last ones unless ``polish_epochs`` follow it) the
 diversity loss of eq. (diversity_loss) over the six behavior-conditioned decodings is added
 to the prediction loss, and the mode classifier learns to pick the candidate closest to the ground truth. The
