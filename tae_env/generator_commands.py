@@ -27,6 +27,8 @@ TRAIN_OPTION_ORDER = (
     "diversity_decoder_only",
     "lr_decay_epochs",
     "teacher_forcing",
+    "intention_cue_dropout",
+    "lane_change_pred_weight",
     "intention_weights",
     "lr_semi",
     "seed",
