@@ -167,6 +167,8 @@ def test_train_generator_options_come_from_the_config_fields():
         "velocity_difference",
         "intention_headway_input",
         "lane_kinematics_input",
+        "relax_headway_ratio",
+        "approach_speed_mps",
     }
 
 
