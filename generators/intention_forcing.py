@@ -32,7 +32,7 @@ from generators.intention_metrics import leftward_velocity, target_lane_frame
 from generators.labels import INTENTIONS
 from generators.lane_change_decision import future_crossing
 from generators.tae import N_INTENTIONS, TAE
-from generators.tae_features import leader_state
+from generators.tae_features import leader_state, model_inputs
 
 #: Largest mean lateral speed (m/s) over the last second of history of a "still" keep window.
 STILL_LATERAL_MPS = 0.1
@@ -61,8 +61,6 @@ def intention_authority(
 ) -> dict:
     """Crossing shares and mean leftward displacement at the horizon per window class and forced intention over
     the first ``max_windows`` windows of ``data`` (all by default; see the module docstring)."""
-    from generators.training import model_inputs
-
     model.eval()
     n = data["target_fut"].shape[0] if max_windows is None else min(max_windows, data["target_fut"].shape[0])
     label = data["intention_label"][:n].long()

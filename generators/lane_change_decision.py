@@ -43,6 +43,7 @@ from torch.nn import functional as fnn
 
 from generators.errors import BadInput
 from generators.intention_metrics import target_lane_frame
+from generators.tae_features import model_inputs
 
 #: Horizon (s) of the decision's probabilities: the windows' future.
 DECISION_HORIZON_S = 3.0
@@ -245,8 +246,6 @@ def driver_scores(u: np.ndarray, scene_id: np.ndarray, vehicle_id: np.ndarray) -
 
 def encoded_scores(model, data: dict[str, torch.Tensor], batch_size: int = 4096) -> np.ndarray:
     """[N] the score u the encoder of ``model`` (:class:`generators.tae.TAE`) reads from each window."""
-    from generators.training import model_inputs
-
     out = []
     with torch.no_grad():
         for i in range(0, data["target_fut"].shape[0], batch_size):

@@ -315,3 +315,15 @@ class FeatureExtractor(nn.Module):
             lead,
             lane_kin,
         )
+
+
+#: Window tensors TAE reads (the rest of a window is labels and bookkeeping).
+MODEL_KEYS = ("target_hist", "target_size", "nbr_hist", "nbr_mask", "nbr_size", "lane_nodes", "lane_rel", "lane_mask")
+
+
+def model_inputs(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The tensors the model reads, in float32 / bool."""
+    out = {k: batch[k] for k in MODEL_KEYS}
+    out["nbr_mask"] = out["nbr_mask"].bool()
+    out["lane_mask"] = out["lane_mask"].bool()
+    return out

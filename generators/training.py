@@ -47,9 +47,8 @@ from generators.latent_sets import (
     sample_priors,
 )
 from generators.tae import N_INTENTIONS, TAE, TAEConfig, leader_state
+from generators.tae_features import MODEL_KEYS, model_inputs
 from generators.training_config import TrainConfig
-
-MODEL_KEYS = ("target_hist", "target_size", "nbr_hist", "nbr_mask", "nbr_size", "lane_nodes", "lane_rel", "lane_mask")
 
 
 def init_weights(model: nn.Module, generator: torch.Generator) -> None:
@@ -67,14 +66,6 @@ def init_weights(model: nn.Module, generator: torch.Generator) -> None:
             last = model.decoder[-1]
             nn.init.zeros_(last.weight)
             nn.init.zeros_(last.bias)
-
-
-def model_inputs(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """The tensors the model reads, in float32 / bool."""
-    out = {k: batch[k] for k in MODEL_KEYS}
-    out["nbr_mask"] = out["nbr_mask"].bool()
-    out["lane_mask"] = out["lane_mask"].bool()
-    return out
 
 
 def _bce(logits: torch.Tensor, real: bool) -> torch.Tensor:
