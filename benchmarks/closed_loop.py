@@ -1,4 +1,4 @@
-"""Closed-loop realism and controllability of TAE-Stress traffic with highway-env's IDM+MOBIL vehicle as the ego.
+r"""Closed-loop realism and controllability of TAE-Stress traffic with highway-env's IDM+MOBIL vehicle as the ego.
 
 ``realism``: N episodes with ``sample`` behaviors: TAE control share of vehicle-steps, episodes with
 background-vs-background collisions, off-road vehicle-steps, and the KL divergence between the histogram of the TAE
