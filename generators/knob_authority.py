@@ -163,11 +163,9 @@ def _weighted_quantiles(v: np.ndarray, w: np.ndarray) -> dict:
     ok = np.isfinite(v) & (w > 0)
     v, w = v[ok], w[ok]
     out: dict = {"weight": float(w.sum())}
-    order = np.argsort(v, kind="stable")
-    cum = np.cumsum(w[order])
     for q in GAP_QUANTILES:
-        key = f"q{round(q * 100):02d}"
-        out[key] = float(v[order][min(np.searchsorted(cum, q * cum[-1]), v.size - 1)]) if v.size else None
+        value = np.quantile(v, q, weights=w, method="inverted_cdf") if v.size else None
+        out[f"q{round(q * 100):02d}"] = None if value is None else float(value)
     return out
 
 

@@ -154,17 +154,10 @@ class LaneChangeDecision:
         """[N, 2] standardized log gaps (front, rear) of the lane on ``side`` [N] (0 left, 1 right) at scores u
         [N]: ``(ln g - mean ln critical gap) / s``, the argument of the acceptance's Phi (+inf without a
         neighbour). A gap is accepted by a driver whose critical-gap quantile z lies below its score."""
+        with torch.no_grad():
+            front, rear = _gap_scores(self._theta(), torch.as_tensor(u, dtype=torch.float64), _tensors(feats))
         rows = np.arange(len(u))
-        out = np.full((len(u), 2), np.inf)
-        front, rear = feats["front"][rows, side], feats["rear"][rows, side]
-        dv_rear = np.clip(feats["rear_dv"][rows, side], 0.0, MAX_DV_MPS)
-        has_f, has_r = np.isfinite(front), np.isfinite(rear)
-        out[has_f, 0] = (np.log(np.maximum(front[has_f], MIN_GAP_M)) - self.c_f0 - self.c_f1 * u[has_f]) / math.exp(
-            self.ln_s_f
-        )
-        mean_r = self.c_r0 + self.c_r1 * u[has_r] + self.c_r2 * dv_rear[has_r]
-        out[has_r, 1] = (np.log(np.maximum(rear[has_r], MIN_GAP_M)) - mean_r) / math.exp(self.ln_s_r)
-        return out
+        return np.stack([front.numpy()[rows, side], rear.numpy()[rows, side]], 1)
 
     def critical_quantiles(self, scores: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """[N, 2] critical-gap quantiles z (standard normal) of drivers who accepted gaps with ``scores`` [N, 2]
@@ -174,35 +167,40 @@ class LaneChangeDecision:
 
     def probabilities(self, u: np.ndarray, feats: dict[str, np.ndarray]) -> np.ndarray:
         """[N, 3] probabilities of keep / left / right within 3 s at scores ``u`` [N] for ``feats``."""
-        theta = torch.tensor([getattr(self, k) for k in PARAMETERS], dtype=torch.float64)
         with torch.no_grad():
-            return _probabilities(theta, torch.as_tensor(u, dtype=torch.float64), _tensors(feats)).numpy()
+            return _probabilities(self._theta(), torch.as_tensor(u, dtype=torch.float64), _tensors(feats)).numpy()
+
+    def _theta(self) -> torch.Tensor:
+        return torch.tensor([getattr(self, k) for k in PARAMETERS], dtype=torch.float64)
 
 
 def _tensors(feats: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
     return {k: torch.as_tensor(v) for k, v in feats.items()}
 
 
-def _probabilities(theta: torch.Tensor, u: torch.Tensor, f: dict[str, torch.Tensor]) -> torch.Tensor:
-    """Differentiable [N, 3] probabilities for parameters ``theta`` (``PARAMETERS`` order), scores u [N]."""
-    b_l, b_r, b_u, b_dv, c_f0, c_f1, ln_s_f, c_r0, c_r1, c_r2, ln_s_r = theta
+def _gap_scores(theta: torch.Tensor, u: torch.Tensor, f: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Standardized log gaps [N, 2] (sides left, right) of the front and of the rear neighbour, the arguments of the
+    acceptance's Phi, for parameters ``theta`` (``PARAMETERS`` order) and scores u [N]; +inf without one."""
+    _, _, _, _, c_f0, c_f1, ln_s_f, c_r0, c_r1, c_r2, ln_s_r = theta
     u = u.unsqueeze(1)  # [N, 1] against the [N, 2] sides
-    has_f, has_r = torch.isfinite(f["front"]), torch.isfinite(f["rear"])
     ln_f = torch.log(torch.nan_to_num(f["front"], nan=1.0).clamp(min=MIN_GAP_M))
     ln_r = torch.log(torch.nan_to_num(f["rear"], nan=1.0).clamp(min=MIN_GAP_M))
-    dv_f = f["front_dv"].clamp(-MAX_DV_MPS, MAX_DV_MPS)
     dv_r = f["rear_dv"].clamp(0.0, MAX_DV_MPS)
+    inf = torch.full_like(ln_f, float("inf"))
+    front = torch.where(torch.isfinite(f["front"]), (ln_f - c_f0 - c_f1 * u) / torch.exp(ln_s_f), inf)
+    rear = torch.where(torch.isfinite(f["rear"]), (ln_r - c_r0 - c_r1 * u - c_r2 * dv_r) / torch.exp(ln_s_r), inf)
+    return front, rear
+
+
+def _probabilities(theta: torch.Tensor, u: torch.Tensor, f: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Differentiable [N, 3] probabilities for parameters ``theta`` (``PARAMETERS`` order), scores u [N]."""
+    b_l, b_r, b_u, b_dv = theta[:4]
+    dv_f = f["front_dv"].clamp(-MAX_DV_MPS, MAX_DV_MPS)
     intercept = torch.stack([b_l, b_r]).unsqueeze(0)
-    log_wish = fnn.logsigmoid(intercept + b_u * u + b_dv * dv_f) + math.log(0.5)
-    log_front = torch.where(
-        has_f, torch.special.log_ndtr((ln_f - c_f0 - c_f1 * u) / torch.exp(ln_s_f)), torch.zeros_like(ln_f)
-    )
-    log_rear = torch.where(
-        has_r,
-        torch.special.log_ndtr((ln_r - c_r0 - c_r1 * u - c_r2 * dv_r) / torch.exp(ln_s_r)),
-        torch.zeros_like(ln_r),
-    )
-    change = torch.where(f["exists"], torch.exp(log_wish + log_front + log_rear), torch.zeros_like(ln_f))
+    log_wish = fnn.logsigmoid(intercept + b_u * u.unsqueeze(1) + b_dv * dv_f) + math.log(0.5)
+    front, rear = _gap_scores(theta, u, f)  # log Phi(+inf) = 0: no neighbour, no constraint
+    log_accept = torch.special.log_ndtr(front) + torch.special.log_ndtr(rear)
+    change = torch.where(f["exists"], torch.exp(log_wish + log_accept), torch.zeros_like(dv_f))
     return torch.cat([(1.0 - change.sum(1, keepdim=True)), change], 1)
 
 

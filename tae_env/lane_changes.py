@@ -40,7 +40,7 @@ def decision_windows(scene: Scene, rows: np.ndarray) -> dict[str, torch.Tensor]:
     hi = np.searchsorted(policy.lane_x, s.x[rows] + reach)
     m = max(int((hi - lo).max()), 1)
     pick = np.minimum(lo[:, None] + np.arange(m)[None, :], len(policy.lane_x) - 1)
-    nodes = policy.lane_nodes.numpy().astype(np.float64)[pick]  # [R, M, 5]
+    nodes = policy.lane_nodes.numpy()[pick].astype(np.float64)  # [R, M, 5]
     nodes[..., 0] -= s.x[rows, None]
     nodes[..., 1] -= s.y[rows, None]
     as_t = torch.from_numpy
