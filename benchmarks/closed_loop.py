@@ -47,6 +47,7 @@ SUMMARY_KEYS = (
     "offroad_share",
     "tae_control_share",
     "fallbacks",
+    "overrides",
     "lane_changes_done",
     "decision_lane_changes",
     "tae_vehicle_km",
@@ -123,13 +124,17 @@ def realism(args: argparse.Namespace) -> dict:
     prior = prior_histogram(bins, model.cfg.agg_mu, model.cfg.agg_sigma)
     eps_ = 1e-9
     kl = float(np.sum(realized * np.log((realized + eps_) / (prior + eps_))))
-    share = sum(e["tae_steps"] for e in eps) / max(sum(e["tae_designated_steps"] for e in eps), 1)
+    designated = max(sum(e["tae_designated_steps"] for e in eps), 1)
+    share = sum(e["tae_steps"] for e in eps) / designated
     bg_eps = sum(e["background_collisions"] > 0 for e in eps)
     offroad = sum(e["offroad_steps"] for e in eps) / max(sum(e["background_steps"] for e in eps), 1)
     fallbacks: dict[str, int] = {}
+    overrides: dict[str, int] = {}
     for e in eps:
         for k, v in e["fallbacks"].items():
             fallbacks[k] = fallbacks.get(k, 0) + v
+        for k, v in e["overrides"].items():
+            overrides[k] = overrides.get(k, 0) + v
     result = {
         **header("closed_loop", None),
         "mode": "realism",
@@ -141,6 +146,8 @@ def realism(args: argparse.Namespace) -> dict:
         "wall_s": wall,
         "tae_control_share": share,
         "fallback_vehicle_steps": fallbacks,
+        "override_vehicle_steps": overrides,
+        "override_vehicle_step_shares": {k: v / designated for k, v in overrides.items()},
         "background_collision_episodes": bg_eps,
         "background_collision_episode_rate": bg_eps / len(eps),
         "background_collision_episode_rate_ci95": wilson_interval(bg_eps, len(eps)),

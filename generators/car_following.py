@@ -70,11 +70,11 @@ def substeps(steps: int, substep_s: float = SUBSTEP_S) -> tuple[int, float]:
 @numba.njit(cache=True)  # IEEE arithmetic, no fastmath: the float64 operations in the order written
 def follow_leader(
     v_now, gap, lead_speed, tau, v_desired, relax, brake_relax, n_sub, h, min_gap_m, urgency_power,
-    velocity_difference, relax_ratio, approach_speed, coarse,
+    velocity_difference, relax_ratio, approach_speed, coarse, coarse_v,
 ):  # pragma: no cover - compiled  # fmt: skip
-    """One follower's positions ``coarse`` [n_sub + 1] (m from now, at 0, h, 2h, ... s) under the law of
-    :func:`car_following_rollout` (all arguments scalars: speeds m/s, gap m, times s; ``velocity_difference``
-    bool; ``relax_ratio`` and ``approach_speed`` 0 = off)."""
+    """One follower's positions ``coarse`` and speeds ``coarse_v`` [n_sub + 1] (m from now and m/s, at 0, h, 2h,
+    ... s) under the law of :func:`car_following_rollout` (all arguments scalars: speeds m/s, gap m, times s;
+    ``velocity_difference`` bool; ``relax_ratio`` and ``approach_speed`` 0 = off)."""
     v = max(v_now, 0.0)
     lead_step = lead_speed * h
     has_leader = gap < NO_LEADER_GAP_M
@@ -88,6 +88,7 @@ def follow_leader(
         speed_cap = max(v_desired, lead_speed + approach_speed)
     x = 0.0
     coarse[0] = 0.0
+    coarse_v[0] = v
     for i in range(n_sub):
         follow = max(gap, min_gap_m) / tau
         v_opt = min(speed_cap, follow)
@@ -109,6 +110,7 @@ def follow_leader(
         step = 0.5 * (v + v_next) * h
         x = x + step
         coarse[i + 1] = x
+        coarse_v[i + 1] = v_next
         gap = gap + lead_step - step
         v = v_next
 
@@ -127,23 +129,34 @@ def sample_times(steps, n_sub, h):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
+def sample_position(coarse, coarse_v, k, frac, h, kinematic):  # pragma: no cover - compiled
+    """Position (m) a fraction ``frac`` of the way through substep ``k`` of :func:`follow_leader`'s output:
+    on the substep's constant-acceleration motion (``kinematic``; speed continuous) or linearly between its ends
+    (speed constant within a substep and jumping between them)."""
+    if kinematic:
+        return coarse[k] + frac * h * (coarse_v[k] + 0.5 * frac * (coarse_v[k + 1] - coarse_v[k]))
+    return coarse[k] * (1 - frac) + coarse[k + 1] * frac
+
+
+@numba.njit(cache=True)
 def follow_leaders(
     v_now, gap, lead_speed, tau, v_desired, relax, brake_relax, steps, n_sub, h, min_gap_m, urgency_power,
-    velocity_difference, relax_ratio, approach_speed,
+    velocity_difference, relax_ratio, approach_speed, kinematic,
 ):  # pragma: no cover - compiled  # fmt: skip
-    """:func:`follow_leader` for B followers (float64 arrays [B]) sampled every 0.1 s -> positions [B, steps] (m)."""
+    """:func:`follow_leader` for B followers (float64 arrays [B]) sampled every 0.1 s (:func:`sample_position`)
+    -> positions [B, steps] (m)."""
     b_count = v_now.shape[0]
     out = np.empty((b_count, steps))
     coarse = np.empty(n_sub + 1)
+    coarse_v = np.empty(n_sub + 1)
     lo, frac = sample_times(steps, n_sub, h)
     for b in range(b_count):
         follow_leader(
             v_now[b], gap[b], lead_speed[b], tau[b], v_desired[b], relax[b], brake_relax[b], n_sub, h, min_gap_m,
-            urgency_power, velocity_difference, relax_ratio, approach_speed, coarse,
+            urgency_power, velocity_difference, relax_ratio, approach_speed, coarse, coarse_v,
         )  # fmt: skip
         for j in range(steps):
-            k = lo[j]
-            out[b, j] = coarse[k] * (1 - frac[j]) + coarse[k + 1] * frac[j]
+            out[b, j] = sample_position(coarse, coarse_v, lo[j], frac[j], h, kinematic)
     return out
 
 
@@ -162,6 +175,7 @@ def car_following_rollout(
     velocity_difference: bool = False,
     relax_headway_ratio: float = 0.0,
     approach_speed_mps: float = 0.0,
+    kinematic_sampling: bool = False,
     rollout: str = "torch",
 ) -> torch.Tensor:
     """Longitudinal positions [B, steps] (m from now, every 0.1 s) of a follower under an optimal-velocity law.
@@ -180,7 +194,9 @@ def car_following_rollout(
     headway at up to A m/s faster than its leader whatever its decoded desired speed (0 = off). The leader keeps
     its speed. Integrated with
     ``substep_s`` steps (semi-implicit in v, exact positions for piecewise-constant acceleration) and sampled at
-    0.1 s by linear interpolation. Inputs are [B] (speeds m/s, gap m, times s).
+    0.1 s on that motion with ``kinematic_sampling`` (the samples' speed is continuous), else by linear
+    interpolation between substeps (the samples' speed jumps at every substep, and their acceleration spikes).
+    Inputs are [B] (speeds m/s, gap m, times s).
 
     ``rollout``: ``"torch"`` (differentiable, traceable, in the inputs' dtype: training) or ``"numba"`` (the
     inference kernel :func:`follow_leaders` in float64, returned in the inputs' dtype; no gradients).
@@ -204,6 +220,7 @@ def car_following_rollout(
             bool(velocity_difference),
             float(relax_headway_ratio),
             float(approach_speed_mps),
+            bool(kinematic_sampling),
         )
         return torch.as_tensor(out, dtype=v_now.dtype, device=v_now.device)
     if relax_headway_ratio > 0:
@@ -218,7 +235,7 @@ def car_following_rollout(
     if approach_speed_mps > 0:
         speed_cap = torch.where(has_leader, torch.maximum(v_desired, lead_speed + approach_speed_mps), v_desired)
     x = torch.zeros_like(v_now)
-    xs = [x]
+    xs, vs = [x], [v]
     for _ in range(n_sub):
         follow = gap.clamp(min=min_gap_m) / tau
         v_opt = torch.minimum(speed_cap, follow)
@@ -240,8 +257,12 @@ def car_following_rollout(
         gap = gap + lead_speed * h - step
         v = v_next
         xs.append(x)
+        vs.append(v)
     coarse = torch.stack(xs, dim=1)  # [B, n_sub + 1] at 0, h, 2h, ...
     t = torch.arange(1, steps + 1, dtype=v_now.dtype, device=v_now.device) * DT_S / h
     lo = t.floor().long().clamp(max=n_sub - 1)
     frac = (t - lo.to(t.dtype)).view(1, -1)
+    if kinematic_sampling:  # as sample_position
+        coarse_v = torch.stack(vs, dim=1)
+        return coarse[:, lo] + frac * h * (coarse_v[:, lo] + 0.5 * frac * (coarse_v[:, lo + 1] - coarse_v[:, lo]))
     return coarse[:, lo] * (1 - frac) + coarse[:, lo + 1] * frac

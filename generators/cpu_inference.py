@@ -163,6 +163,7 @@ class CpuTAE:
         self.velocity_difference = bool(cfg.velocity_difference)
         self.relax_ratio = float(cfg.relax_headway_ratio)
         self.approach_speed = float(cfg.approach_speed_mps)
+        self.kinematic_sampling = bool(cfg.kinematic_sampling)
         self._buffers: dict[tuple[int, int], tuple[np.ndarray, ...]] = {}
 
     def _cnn(self, v: int, h: int) -> tuple:
@@ -325,4 +326,5 @@ class CpuTAE:
             self.velocity_difference,
             self.relax_ratio,
             self.approach_speed,
+            self.kinematic_sampling,
         )

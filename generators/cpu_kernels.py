@@ -12,7 +12,7 @@ import numba
 import numpy as np
 import scipy.linalg.cython_blas  # noqa: F401 - the BLAS numba's products call, loaded now so thread limits see it
 
-from generators.car_following import DT_S, MIN_GAP_M, follow_leader, sample_times
+from generators.car_following import DT_S, MIN_GAP_M, follow_leader, sample_position, sample_times
 from generators.tae_features import LEADER_LATERAL_M, NO_LEADER_GAP_M, POS_SCALE_M, SPEED_SCALE_MPS
 
 GROUP_NORM_EPS = 1e-5
@@ -31,6 +31,7 @@ _jit = numba.njit(cache=True, fastmath=FASTMATH_FLAGS)
 _jit_fast_uncached = numba.njit(cache=False, fastmath=FASTMATH_FLAGS)
 _follow_leader = _jit_fast_uncached(follow_leader.py_func)
 _sample_times = _jit_fast_uncached(sample_times.py_func)
+_sample_position = _jit_fast_uncached(sample_position.py_func)
 
 
 # --- compiled kernels -----------------------------------------------------------------------------------------
@@ -426,6 +427,7 @@ def decode_plans(
     velocity_difference,
     relax_ratio,
     approach_speed,
+    kinematic,
 ):  # pragma: no cover - compiled
     """Behavior latents, decoder layers and the car-following rollout -> (plans [B, F, 2] in the frame of
     ``origin`` [B, 2] (m), desired speeds [B] (m/s), finite [B] bool); see
@@ -450,6 +452,7 @@ def decode_plans(
     finite = np.ones(b_count, np.bool_)
     h = f * DT_S / n_sub
     coarse = np.empty(n_sub + 1)
+    coarse_v = np.empty(n_sub + 1)
     lo, frac = _sample_times(f, n_sub, h)
     for b in range(b_count):
         decoded = np.float32(lead[b, 3] + np.float32(speed_margin) + np.float32(5.0) * np.tanh(raw[b, 2 * f]))
@@ -462,12 +465,12 @@ def decode_plans(
         _follow_leader(
             np.float64(lead[b, 3]), np.float64(lead[b, 0]), np.float64(lead[b, 1]), tau, np.float64(vd), relax,
             brake_relax, n_sub, h, MIN_GAP_M, urgency_power, velocity_difference, relax_ratio, approach_speed, coarse,
+            coarse_v,
         )  # fmt: skip
         ox = origin[b, 0]
         oy = origin[b, 1]
         for j in range(f):
-            k = lo[j]
-            px = coarse[k] * (1 - frac[j]) + coarse[k + 1] * frac[j] + raw[b, 2 * j] * res_scale + ox
+            px = _sample_position(coarse, coarse_v, lo[j], frac[j], h, kinematic) + raw[b, 2 * j] * res_scale + ox
             py = lead[b, 4] * np.float32((j + 1) * DT_S) + raw[b, 2 * j + 1] * res_scale + oy
             out[b, j, 0] = px
             out[b, j, 1] = py

@@ -117,6 +117,9 @@ class TAEConfig:
             (m/s), capped by ``gap / tau`` as ever, so a follower commanded a shorter headway than it keeps closes up
             to it whatever its decoded desired speed (the prediction loss pulls that to the present speed); 0 = off
             (as in checkpoints of 0.3.0 and before), else within (0, 15].
+        kinematic_sampling: the rollout's 0.1 s samples lie on its constant-acceleration substeps, so a plan's speed
+            is continuous; off = linear between substeps (as in checkpoints of 0.3.0 and before), whose speed jumps
+            every 0.3 s and whose acceleration spikes to 3x the rollout's.
         intention_headway_input: the intention head also sees the aggressiveness score u (one linear layer over the
             encoder trunk's output and u), so a commanded score changes the intention probabilities
             (:meth:`TAE.intention_logits`); off as in checkpoints of 0.3.0 and before.
@@ -201,6 +204,14 @@ class TAEConfig:
             "up to 15)",
         },
     )
+    kinematic_sampling: bool = field(
+        default=False,
+        metadata={
+            "negatable": True,
+            "help": "sample the car-following rollout on its constant-acceleration substeps, so plans have a "
+            "continuous speed (default off: linear between 0.3 s substeps)",
+        },
+    )
     intention_headway_input: bool = field(
         default=False,
         metadata={
@@ -261,7 +272,7 @@ class TAEConfig:
         if not (isinstance(approach, int | float) and 0.0 <= approach <= 15.0):
             raise ValueError(f"approach_speed_mps must be 0 (off) or within (0, 15] m/s, got {approach!r}")
         object.__setattr__(self, "approach_speed_mps", float(approach))
-        for name in ("velocity_difference", "intention_headway_input", "lane_kinematics_input"):
+        for name in ("velocity_difference", "kinematic_sampling", "intention_headway_input", "lane_kinematics_input"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if not self.agg_sigma > 0:
@@ -444,6 +455,7 @@ class TAE(nn.Module):
             velocity_difference=cfg.velocity_difference,
             relax_headway_ratio=cfg.relax_headway_ratio,
             approach_speed_mps=cfg.approach_speed_mps,
+            kinematic_sampling=cfg.kinematic_sampling,
             rollout=rollout,
         )
         return torch.stack([long, lat], dim=-1) + res, v_desired

@@ -21,6 +21,9 @@ extents overlap the ego's.
 **Time headway** (s, TAE vehicles while following, sampled at 10 Hz): front-to-front distance to the leader divided
 by the follower's speed, counted when the follower is steady following (speed >= 3 m/s, headway < 6 s, speed
 difference <= 2 m/s, |acceleration| <= 1.5 m/s^2, not changing lanes), as in the dataset's labels.
+**TAE control share** (``tae_control_share``): the share of TAE vehicle-frames that follow TAE's plan as TAE
+decoded it; a frame off its plan counts under ``fallbacks`` (by reason), a frame on a plan the env changed counts
+under ``overrides`` (by kind, see ``tae_env.replanning.OVERRIDE_KINDS``; one frame may count under several).
 **Surrogate safety measures** of the ego (same-lane time headway, DRAC, PET, hard braking, conflicts): see
 :mod:`tae_env.surrogate_safety`.
 """
@@ -89,10 +92,11 @@ class EpisodeMetrics:
         self.offroad_steps = 0  # background vehicle-frames off the lanes
         self.background_steps = 0
         self.ego_offroad_steps = 0
-        self.tae_steps = 0  # vehicle-frames of TAE vehicles following a TAE plan
+        self.tae_steps = 0  # vehicle-frames of TAE vehicles following TAE's plan unchanged
         self.tae_designated_steps = 0  # vehicle-frames of vehicles designated TAE
         self.tae_distance_m = 0.0  # m driven by the TAE vehicles (not crashed), summed over vehicles
         self.fallbacks: Counter = Counter()  # TAE vehicle-steps not following their TAE plan, by reason
+        self.overrides: Counter = Counter()  # TAE vehicle-steps following a plan the env changed, by kind
         self.infeasible_intentions = 0
         self.lane_changes_done = 0
         self.decision_lane_changes = 0
@@ -145,6 +149,7 @@ class EpisodeMetrics:
             "ego_offroad_steps": self.ego_offroad_steps,
             "tae_control_share": self.tae_steps / max(self.tae_designated_steps, 1),
             "fallbacks": dict(self.fallbacks),
+            "overrides": dict(self.overrides),
             "infeasible_intentions": self.infeasible_intentions,
             "lane_changes_done": self.lane_changes_done,
             "decision_lane_changes": self.decision_lane_changes,

@@ -10,6 +10,19 @@ from tae_env.scene import PlanTracking, Scene
 
 #: Why a TAE vehicle is not following its TAE plan in a frame (index 0 = it is).
 FALLBACK_REASONS = ("none", "non_finite_plan", "plan_leaves_road", "emergency_braking")
+#: What the env changed in a TAE vehicle's plan or command while it follows the plan, one bit each
+#: (``drivers.plan_override`` and the tracking step; counted per vehicle-frame in ``episode_metrics["overrides"]``):
+#: ``lane_centring`` a keep-lane plan's lateral path moved onto the lane centre, ``lane_change_shaping`` a
+#: lane-change plan's lateral path saturated at the target lane's centre (each counted where it moves the part of
+#: the plan followed before the next replan by more than ``LATERAL_OVERRIDE_M``), ``gap_rule`` a lane change
+#: timed by the env's gap formula (``lane_change_model`` "gap_rule"), ``acceleration_limit`` / ``steering_limit``
+#: the tracking command cut by the vehicle limits (by more than ``ACCEL_OVERRIDE_MPS2`` / ``STEERING_OVERRIDE_RAD``).
+OVERRIDE_KINDS = ("lane_centring", "lane_change_shaping", "gap_rule", "acceleration_limit", "steering_limit")
+#: m: a lateral reshaping that moves the followed part of the plan by less than this is not counted (a tenth of
+#: the 2 m side-by-side clearance of adjacent lanes' vehicles).
+LATERAL_OVERRIDE_M = 0.2
+#: m/s^2 and rad: cuts of the tracking command below these are not counted.
+ACCEL_OVERRIDE_MPS2, STEERING_OVERRIDE_RAD = 0.1, 0.01
 #: Time constant (s) with which keep-lane plans return to the lane centre.
 LANE_CENTRING_S = 1.5
 
@@ -24,6 +37,7 @@ def replan(scene: Scene, rng: np.random.Generator) -> None:
     rows = (scene.kinds.tae & s.active & ~s.crashed).nonzero()[0]
     s.plan_ok[:] = False
     d.plan_fallback[:] = 0
+    d.plan_override[:] = 0
     reset_context = scene.tracking.reset_context
     scene.tracking = PlanTracking(plan_time=scene.time_s)
     if not len(rows):
@@ -42,12 +56,20 @@ def replan(scene: Scene, rng: np.random.Generator) -> None:
     plan = out["plan"]
     finite = out["finite"]
     d.change_probs[rows] = out["window_intention_probs"]
+    tae_y = plan[:, :, 1].copy()
     keep = finite & (model_intention == 0)
     if keep.any():
         plan[keep, :, 1] = lane_anchored_lateral(scene, rows[keep], plan[keep, :, 0])
     change = finite & (model_intention > 0)
     if change.any():
         plan[change, :, 1] = lane_change_lateral(scene, rows[change], plan[change, :, 1])
+    followed = max(1, round(scene.config["replan_interval"] / traffic.PLAN_DT_S))
+    moved = finite & (np.abs(plan[:, :followed, 1] - tae_y[:, :followed]).max(axis=1) > LATERAL_OVERRIDE_M)
+    bits = np.where(keep & moved, override_bit("lane_centring"), 0)
+    bits |= np.where(change & moved, override_bit("lane_change_shaping"), 0)
+    if scene.config["lane_change_model"] == "gap_rule":
+        bits |= np.where(commanded > 0, override_bit("gap_rule"), 0)
+    d.plan_override[rows] = bits
     end_ok = np.ones(len(rows), dtype=bool)
     if finite.any():
         # the last plan point before the end of the road must lie on a lane
@@ -67,6 +89,11 @@ def replan(scene: Scene, rng: np.random.Generator) -> None:
     scene.tracking.profiles = traffic.plan_profiles(s.plan[good], s.heading[good])
     tail = (plan[ok, -1] - plan[ok, -2]) / traffic.PLAN_DT_S
     s.target_speed[good] = traffic.clip(np.hypot(tail[:, 0], tail[:, 1]), 1.0, traffic.MAX_SPEED_MPS)
+
+
+def override_bit(kind: str) -> int:
+    """The bit of one of ``OVERRIDE_KINDS`` in ``drivers.plan_override``."""
+    return 1 << OVERRIDE_KINDS.index(kind)
 
 
 def lane_anchored_lateral(scene: Scene, rows: np.ndarray, plan_x: np.ndarray) -> np.ndarray:

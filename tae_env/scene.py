@@ -49,6 +49,8 @@ class DriverState:
         idm_target_y: lane-centre y (m) an IDM vehicle is changing to (NaN = none).
         last_lane_change: time (s) of each row's last change of lane centre (-inf = never).
         plan_fallback: index into ``FALLBACK_REASONS`` of why a row does not follow its plan this interval.
+        plan_override: bits of ``OVERRIDE_KINDS`` (:mod:`tae_env.replanning`) the env applied to a row's plan at
+            the last replan.
     """
 
     u_fixed: np.ndarray
@@ -68,6 +70,7 @@ class DriverState:
     idm_target_y: np.ndarray
     last_lane_change: np.ndarray
     plan_fallback: np.ndarray
+    plan_override: np.ndarray
 
     @classmethod
     def empty(cls, n: int) -> DriverState:
@@ -92,6 +95,7 @@ class DriverState:
             idm_target_y=np.full(n, np.nan),
             last_lane_change=np.full(n, -np.inf),
             plan_fallback=np.zeros(n, dtype=np.int64),
+            plan_override=np.zeros(n, dtype=np.int64),
         )
 
 

@@ -6,11 +6,18 @@ from __future__ import annotations
 import numpy as np
 
 from tae_env import traffic
-from tae_env.replanning import FALLBACK_REASONS
+from tae_env.replanning import (
+    ACCEL_OVERRIDE_MPS2,
+    FALLBACK_REASONS,
+    OVERRIDE_KINDS,
+    STEERING_OVERRIDE_RAD,
+    override_bit,
+)
 from tae_env.scene import Scene
 
 #: A TAE vehicle whose closing speed needs more than this deceleration (m/s^2) to stop 2 m behind its leader
-#: brakes with that deceleration (an override of TAE's longitudinal command, counted as a fallback).
+#: brakes with that deceleration (an override of TAE's longitudinal command, counted as a fallback where it brakes
+#: harder than TAE's command).
 EMERGENCY_DECEL_MPS2 = 3.0
 
 
@@ -19,7 +26,8 @@ def step_background(scene: Scene, dt: float) -> None:
 
     TAE vehicles with a plan follow it (:func:`tae_env.traffic.track_plans`) and brake when the closing on their
     leader needs more than ``EMERGENCY_DECEL_MPS2`` (after ``reaction_time_s``); the others drive IDM with lane
-    keeping (or their MOBIL lane change). Counts each TAE vehicle's frame by why it left its plan.
+    keeping (or their MOBIL lane change). Counts each TAE vehicle's frame by why it left its plan, or by what the
+    env changed in the plan it follows (``OVERRIDE_KINDS``; the control share counts frames with neither).
     """
     s, d = scene.traffic, scene.drivers
     bg = (s.active & scene.kinds.background).nonzero()[0]
@@ -30,6 +38,7 @@ def step_background(scene: Scene, dt: float) -> None:
     on_plan = tae & s.plan_ok[bg]
     tracked = bg[on_plan]
     reason = d.plan_fallback.copy()
+    override = d.plan_override.copy()
     if len(tracked):
         plans = scene.tracking
         t = (scene.frame - round(plans.plan_time * scene.config["simulation_frequency"])) * dt
@@ -53,8 +62,15 @@ def step_background(scene: Scene, dt: float) -> None:
             brake &= now - since >= react - 1e-9
         if brake.any():
             rows = tracked[brake]
+            # counted where it cuts TAE's command, not where TAE already brakes that hard
+            cuts = s.accel[rows] > -need[brake] + ACCEL_OVERRIDE_MPS2
+            reason[rows[cuts]] = FALLBACK_REASONS.index("emergency_braking")
             s.accel[rows] = np.minimum(s.accel[rows], -need[brake])
-            reason[rows] = FALLBACK_REASONS.index("emergency_braking")
+        a, st = s.accel[tracked], s.steering[tracked]
+        cut_a = np.abs(a - traffic.clip(a, -traffic.MAX_BRAKE_MPS2, traffic.MAX_ACCEL_MPS2)) > ACCEL_OVERRIDE_MPS2
+        cut_s = np.abs(st - traffic.clip(st, -traffic.MAX_STEERING_RAD, traffic.MAX_STEERING_RAD))
+        override[tracked] |= np.where(cut_a, override_bit("acceleration_limit"), 0)
+        override[tracked] |= np.where(cut_s > STEERING_OVERRIDE_RAD, override_bit("steering_limit"), 0)
     idm = bg[~on_plan]
     if len(idm):
         s.accel[idm] = traffic.idm_acceleration(s, lead, gap)[idm]
@@ -64,11 +80,17 @@ def step_background(scene: Scene, dt: float) -> None:
     m = scene.metrics
     m.tae_designated_steps += len(bg_tae)
     m.tae_distance_m += float(s.speed[bg_tae].sum()) * dt
-    counts = np.bincount(reason[bg_tae], minlength=len(FALLBACK_REASONS)).tolist()
-    m.tae_steps += counts[0]
+    reason, override = reason[bg_tae], override[bg_tae]
+    counts = np.bincount(reason, minlength=len(FALLBACK_REASONS)).tolist()
     for k in range(1, len(counts)):
         if counts[k]:
             m.fallbacks[FALLBACK_REASONS[k]] += counts[k]
+    on_plan_bits = override[reason == 0]
+    m.tae_steps += int(np.count_nonzero(on_plan_bits == 0))
+    for kind in OVERRIDE_KINDS:
+        hits = int(np.count_nonzero(on_plan_bits & override_bit(kind)))
+        if hits:
+            m.overrides[kind] += hits
 
 
 def update_lanes(scene: Scene) -> np.ndarray:

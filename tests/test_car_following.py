@@ -34,6 +34,7 @@ OPTION_CHANGES = {
     "velocity_difference": True,
     "relax_headway_ratio": 0.5,
     "approach_speed_mps": 6.0,
+    "kinematic_sampling": True,
     "agg_mu": 0.6,
     "agg_sigma": 0.6,
     "decoder_headway_input": True,
@@ -191,6 +192,7 @@ def test_numba_rollout_reads_every_rollout_option():
         "velocity_difference": False,
         "relax_headway_ratio": 0.0,
         "approach_speed_mps": 0.0,
+        "kinematic_sampling": False,
     }
     changes = {
         "min_gap_m": 12.0,
@@ -200,7 +202,10 @@ def test_numba_rollout_reads_every_rollout_option():
         "velocity_difference": True,
         "relax_headway_ratio": 0.5,
         "approach_speed_mps": 6.0,
+        "kinematic_sampling": True,
     }
+    #: m, the least change each keyword must make (the sampling moves positions within a substep only)
+    least = {"kinematic_sampling": 1e-3}
     signature = inspect.signature(car_following_rollout).parameters
     assert set(changes) == {k for k, p in signature.items() if p.default is not p.empty and k != "rollout"}
     for name, value in [(None, None), *changes.items()]:
@@ -210,7 +215,7 @@ def test_numba_rollout_reads_every_rollout_option():
         torch.testing.assert_close(numba_x, torch_x, rtol=0, atol=ATOL_F64_M)
         if name is not None:
             reference = car_following_rollout(v, gap, lead, tau, vd, relax, 30, **base, rollout="numba")
-            assert float((numba_x - reference).abs().max()) > 0.1, f"the kernel ignores {name}"
+            assert float((numba_x - reference).abs().max()) > least.get(name, 0.1), f"the kernel ignores {name}"
 
 
 def _both(*args, **kwargs) -> dict[str, torch.Tensor]:
@@ -341,3 +346,26 @@ def test_numba_rollout_refuses_inputs_that_need_gradients():
         car_following_rollout(one, one, one, one, one, one.requires_grad_(True), 30, rollout="numba")
     with torch.no_grad():  # the same inputs without gradients are fine
         assert car_following_rollout(one, one, one, one, one, one, 30, rollout="numba").shape == (1, 30)
+
+
+def test_kinematic_sampling_keeps_the_plans_speed_continuous():
+    """Sampled on the substeps' constant-acceleration motion, a plan's 0.1 s accelerations stay within the
+    rollout's soft limits (3 m/s^2 up, 8 down); linear interpolation between 0.3 s substeps makes the speed jump
+    at each substep boundary, so the same rollout shows accelerations far beyond them."""
+    rng = np.random.default_rng(5)
+    n = 300
+    v = torch.tensor(rng.uniform(5.0, 30.0, n))
+    gap = torch.tensor(rng.uniform(5.0, 120.0, n))
+    lead = torch.tensor(rng.uniform(0.0, 30.0, n))
+    tau = torch.tensor(rng.uniform(0.8, 3.0, n))
+    vd = v + torch.tensor(rng.uniform(-5.0, 8.0, n))
+    relax = torch.tensor(rng.uniform(0.3, 3.0, n))
+    peak = {}
+    for kinematic in (False, True):
+        x = _both(v, gap, lead, tau, vd, relax, 30, kinematic_sampling=kinematic)["numba"]
+        x = torch.cat([torch.zeros(n, 1, dtype=x.dtype), x], dim=1)
+        speed = torch.diff(x, dim=1) / 0.1
+        accel = torch.diff(torch.cat([v.unsqueeze(1), speed], dim=1), dim=1)[:, 1:] / 0.1
+        peak[kinematic] = (float(accel.max()), float(accel.min()))
+    assert peak[True][0] <= 3.0 + 1e-6 and peak[True][1] >= -8.0 - 1e-6, peak
+    assert peak[False][0] > 4.0 or peak[False][1] < -10.0, peak

@@ -172,6 +172,30 @@ def test_behavior_programs_set_the_latents():
     assert {b["program"] for b in info["behaviors"]} == {"sample"}
 
 
+def test_the_env_changes_to_tae_plans_are_counted_by_kind(monkeypatch):
+    """Commanded lane changes timed by the env's gap rule, and keep-lane plans the lane centring moves by more than
+    ``LATERAL_OVERRIDE_M`` (here moved 0.5 m further), count as overrides of their kind; a frame with an override
+    or a fallback is not TAE control."""
+    from tae_env import replanning
+
+    env = make("TAE-Stress-v0", vehicles_count=12)
+    env.reset(seed=1, options={"behavior": {"program": "sweep", "offset": 0.0, "intention": "left"}})
+    for _ in range(4):
+        env.step(1)
+    assert env.metrics.overrides["gap_rule"] > 0
+    env.reset(seed=1, options={"behavior": {"program": "sweep", "offset": 0.0, "intention": "keep"}})
+    env.step(1)
+    assert not env.metrics.overrides["gap_rule"]
+    centring = replanning.lane_anchored_lateral
+    monkeypatch.setattr(replanning, "lane_anchored_lateral", lambda *a: centring(*a) + 0.5)
+    before = env.metrics.overrides["lane_centring"]
+    env.step(1)
+    m = env.metrics
+    assert m.overrides["lane_centring"] - before >= 0.5 * len(env.bg_rows) * 10
+    off_control = sum(m.fallbacks.values()) + max(m.overrides.values())
+    assert m.tae_steps <= m.tae_designated_steps - off_control
+
+
 def test_idm_share_gives_idm_vehicles_that_change_lanes():
     env = make("TAE-Stress-v0", vehicles_count=20, idm_share=0.5)
     _, info = env.reset(seed=0)
@@ -391,8 +415,12 @@ def test_array_road_neighbours_match_highway_env(env_id):
 
 
 @pytest.mark.parametrize("reaction", [0.0, 0.5])
-def test_emergency_braking_waits_for_the_reaction_time(reaction):
-    """A TAE driver closing fast on a slow leader brakes at once, or ``reaction_time_s`` after the danger began."""
+def test_emergency_braking_waits_for_the_reaction_time(reaction, monkeypatch):
+    """A TAE driver closing fast on a slow leader brakes at once, or ``reaction_time_s`` after the danger began
+    (its plan commands no braking, so every engagement cuts its command and is counted)."""
+    from tae_env import traffic
+
+    monkeypatch.setattr(traffic, "track_plans", lambda s, rows, t, profiles: (np.zeros(len(rows)), np.zeros(len(rows))))
     env = make("TAE-Stress-v0", vehicles_count=3, lanes_count=2, reaction_time_s=reaction)
     env.reset(seed=0)
     base = env.unwrapped
