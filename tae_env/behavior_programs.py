@@ -42,7 +42,7 @@ def assign_behaviors(scene: Scene, spec: Mapping[str, Any], spawn_u: np.ndarray)
     scene.tracking.reset_context = ctx  # the first replan happens at the same instant: reuse it
     u_enc = np.full(n, np.nan)
     u_enc[tae_rows] = enc["u"]
-    d.v_desired[tae_rows] = enc["v_desired"]  # the driver's desired speed, kept for the episode
+    d.v_desired[tae_rows] = enc["v_desired"]  # the driver's desired speed, kept for the episode (see below)
     d.u_fixed[tae_rows] = u_enc[tae_rows]  # encode: the most likely value, fixed for the episode
     d.change_probs[tae_rows] = enc["window_intention_probs"]
     dist = np.hypot(s.x[tae_rows] - s.x[0], s.y[tae_rows] - s.y[0])
@@ -71,6 +71,10 @@ def assign_behaviors(scene: Scene, spec: Mapping[str, Any], spawn_u: np.ndarray)
             d.intention[r] = INTENTIONS.index(v["intention"])
             if v["intention"] == "keep":
                 d.baseline[r] = 0
+    if scene.config["desired_speed_score"] == "commanded":
+        with scene.policy.session():
+            commanded = scene.policy.decode(ctx, d.u_fixed[tae_rows], np.zeros(len(tae_rows), dtype=np.int64))
+        d.v_desired[tae_rows] = commanded["v_desired"]
     start_lane_changes(scene, tae_rows[d.intention[tae_rows] > 0], count_infeasible=True)
     d.initial_intention[:] = d.intention
 

@@ -26,6 +26,9 @@ INFERENCE_BACKENDS = ("cpu", "torchscript", "eager")
 #: score-conditioned lane-change decision (:mod:`generators.lane_change_decision`) at the driver's score and the
 #: gaps of the neighbouring lanes, nothing else.
 LANE_CHANGE_MODELS = ("gap_rule", "decision")
+#: The score each TAE driver's desired speed (kept for the episode) is decoded with at reset: the one TAE encodes
+#: from its history, or the one its behavior program commands (a swept driver cruises as its offset score does).
+DESIRED_SPEED_SCORES = ("encoded", "commanded")
 #: Observation features the fast Kinematics builder supports.
 KINEMATIC_FEATURES = ("presence", "x", "y", "vx", "vy", "heading", "cos_h", "sin_h")
 
@@ -88,6 +91,7 @@ def default_config(scenario: str) -> dict[str, Any]:
         "risky_distance": 0.5,  # m, outline distance under which the ego's situation counts as risky
         "gap_acceptance": dict(DEFAULT_GAP_ACCEPTANCE),  # lane-change gaps: max(min_gap_m, fraction*tau*v)
         "lane_change_model": "gap_rule",  # who decides free TAE drivers' lane changes, see LANE_CHANGE_MODELS
+        "desired_speed_score": "encoded",  # the score desired speeds are decoded with, see DESIRED_SPEED_SCORES
         "reaction_time_s": 0.0,  # s a TAE driver takes from a danger to emergency braking (0 = at once)
         "show_plans": False,  # draw the TAE plans in rgb_array frames
         "torch_threads": 1,  # torch/BLAS threads inside TAE inference only, restored after; None = process setting
@@ -275,6 +279,8 @@ def validate_config(config: Mapping[str, Any] | None, scenario: str) -> dict[str
     cfg["gap_acceptance"] = {k: float(v) for k, v in ga.items()}
     if cfg["lane_change_model"] not in LANE_CHANGE_MODELS:
         raise _fail("lane_change_model", cfg["lane_change_model"], f"one of {list(LANE_CHANGE_MODELS)}")
+    if cfg["desired_speed_score"] not in DESIRED_SPEED_SCORES:
+        raise _fail("desired_speed_score", cfg["desired_speed_score"], f"one of {list(DESIRED_SPEED_SCORES)}")
     threads = cfg["torch_threads"]
     if threads is not None:
         _number("torch_threads", threads, 1, 256, integer=True)

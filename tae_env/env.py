@@ -430,33 +430,33 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
     Terminated when the ego crashes or, with ``offroad_terminal`` (default True), leaves the road. Truncated at
     ``duration`` seconds (40).
 
-    ## Arguments
-    ``gym.make("TAE-Stress-v0", config={...}, render_mode=None | "rgb_array" | "human")``. highway-env keys:
-    observation, action, simulation_frequency (10 Hz, a multiple of 10), policy_frequency (1 Hz), duration,
+    ## Arguments ``gym.make("TAE-Stress-v0", config={...}, render_mode=None | "rgb_array" | "human")``. highway-env
+    keys: observation, action, simulation_frequency (10 Hz, a multiple of 10), policy_frequency (1 Hz), duration,
     lanes_count (4), vehicles_count (50), vehicles_density, initial_lane_id, collision_reward, right_lane_reward,
     high_speed_reward, lane_change_reward, reward_speed_range, normalize_reward, offroad_terminal, screen_width,
     screen_height, centering_position, scaling, show_trajectories, render_agent, real_time_rendering. Own keys:
     ``behavior`` (a program name or ``{"program": "sample" | "encode" | "sweep" | "fixed", "offset": sigma (sweep),
-    "intention": None | "keep" | "left" | "right" (sweep), "values": [{"headway_s" or "aggressiveness",
-    "intention"}, ...] (fixed, nearest to the ego first), "affected": "all" | k, "shift": sigma (sample)}``;
-    override per episode with ``reset(options={"behavior": ...})``), checkpoint, replan_interval, idm_share,
-    ego_vehicle_type, ego_spawn_fraction, collision_penalty, risky_distance (0.5 m), gap_acceptance
-    (``{"fraction": 0.3, "min_gap_m": 4.0, "horizon_s": 1.0, "imposed_decel_mps2": 1.0, "decel_exponent": 4.0}``:
-    a lane change waits for front and rear bumper gaps of at least ``max(min_gap_m, fraction * tau * v)`` in which
-    neither the new follower nor the changer itself, closing for ``horizon_s`` seconds before braking, has to brake
-    harder than ``imposed_decel_mps2 * (tau_median / tau) ** decel_exponent`` m/s^2 (MOBIL's safety criterion, bolder
-    for aggressive drivers: 1 m/s^2 at the median headway, 5.8 at 0.645 times it); a change whose gap closes before it
-    reaches the lane boundary is given up; ``imposed_decel_mps2 = 0`` uses the gaps projected over ``horizon_s``
-    at the present speeds instead), lane_change_model (``"gap_rule"``: the intention rates above and that gap rule;
-    ``"decision"``: the checkpoint's score-conditioned lane-change decision, :mod:`generators.lane_change_decision`,
-    draws each free driver's changes at its score and the neighbouring lanes' gaps, and the driver re-checks its gaps
-    against critical gaps drawn at the start until the lane line; needs a checkpoint trained with
-    ``--lane-change-decision``), reaction_time_s (0 s: a TAE driver who needs emergency braking brakes that many
-    seconds after the danger began; the danger ends when the braking needed falls under half the 3 m/s^2 level),
-    show_plans, torch_threads (torch and BLAS threads of TAE's inference, 1: set for each inference call and
-    restored after, so the process's settings stay as they were; None runs it with them), inference_backend
-    (``"cpu"``: TAE's compiled CPU twin; ``"torchscript"`` or ``"eager"``: the torch module; the same plans to
-    float32 rounding). Unknown keys and bad values raise ``ValueError``.
+    "intention": None | "keep" | "left" | "right" (sweep), "values": [{"headway_s" or "aggressiveness", "intention"},
+    ...] (fixed, nearest to the ego first), "affected": "all" | k, "shift": sigma (sample)}``; override per episode with
+    ``reset(options={"behavior": ...})``), checkpoint, replan_interval, idm_share, ego_vehicle_type, ego_spawn_fraction,
+    collision_penalty, risky_distance (0.5 m), gap_acceptance (``{"fraction": 0.3, "min_gap_m": 4.0, "horizon_s": 1.0,
+    "imposed_decel_mps2": 1.0, "decel_exponent": 4.0}``: a lane change waits for front and rear bumper gaps of at least
+    ``max(min_gap_m, fraction * tau * v)`` in which neither the new follower nor the changer itself, closing for
+    ``horizon_s`` seconds before braking, has to brake harder than ``imposed_decel_mps2 * (tau_median / tau) **
+    decel_exponent`` m/s^2 (MOBIL's safety criterion, bolder for aggressive drivers: 1 m/s^2 at the median headway, 5.8
+    at 0.645 times it); a change whose gap closes before it reaches the lane boundary is given up; ``imposed_decel_mps2
+    = 0`` uses the gaps projected over ``horizon_s`` at the present speeds instead), lane_change_model (``"gap_rule"``:
+    the intention rates above and that gap rule; ``"decision"``: the checkpoint's score-conditioned lane-change
+    decision, :mod:`generators.lane_change_decision`, draws each free driver's changes at its score and the neighbouring
+    lanes' gaps, and the driver re-checks its gaps against critical gaps drawn at the start until the lane line; needs a
+    checkpoint trained with ``--lane-change-decision``), desired_speed_score (``"encoded"``: each driver's desired
+    speed, kept for the episode, is decoded at reset with the score TAE encodes; ``"commanded"``: with the score its
+    behavior program sets, so a swept driver also cruises as its offset score does), reaction_time_s (0 s: a TAE driver
+    who needs emergency braking brakes that many seconds after the danger began; the danger ends when the braking needed
+    falls under half the 3 m/s^2 level), show_plans, torch_threads (torch and BLAS threads of TAE's inference, 1: set
+    for each inference call and restored after, so the process's settings stay as they were; None runs it with them),
+    inference_backend (``"cpu"``: TAE's compiled CPU twin; ``"torchscript"`` or ``"eager"``: the torch module; the same
+    plans to float32 rounding). Unknown keys and bad values raise ``ValueError``.
 
     Programs: ``sample`` draws each vehicle's aggressiveness from the prior and its intention from the training
     data's class frequencies (with ``shift`` s, the background draws come from N(-s, 1) instead of the prior

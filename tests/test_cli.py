@@ -169,6 +169,7 @@ def test_train_generator_options_come_from_the_config_fields():
         "lane_kinematics_input",
         "relax_headway_ratio",
         "approach_speed_mps",
+        "kinematic_sampling",
     }
 
 

@@ -470,3 +470,27 @@ def test_crowded_lane_windows_fall_back_to_the_nearest_nodes(monkeypatch):
     fallback = policy.plan(states, mask, sizes, rows, np.full(n, np.nan), np.full(n, -1))
     np.testing.assert_allclose(fallback["plan"], normal["plan"], atol=1e-4)
     np.testing.assert_allclose(fallback["u"], normal["u"], atol=1e-6)
+
+
+def test_desired_speed_can_be_decoded_with_the_commanded_score():
+    """With ``desired_speed_score`` "commanded" the desired speeds kept for the episode are those TAE decodes at
+    each swept driver's offset score; "encoded" keeps those of the encoded score whatever the offset."""
+    speeds = {}
+    for mode in ("encoded", "commanded"):
+        for offset in (0.0, 2.0):
+            env = make("TAE-Stress-v0", vehicles_count=12, desired_speed_score=mode)
+            env.reset(seed=3, options={"behavior": {"program": "sweep", "offset": offset}})
+            rows = env.bg_rows
+            speeds[mode, offset] = env.scene.drivers.v_desired[rows].copy()
+            if mode == "commanded":
+                d = env.scene.drivers
+                states, mask = env.history.ordered()
+                sizes = np.stack([env.traffic.length, env.traffic.width], 1)
+                ctx = env.tae_policy.encode(states, mask, sizes, rows)
+                want = env.tae_policy.decode(ctx, d.u_fixed[rows], np.zeros(len(rows), dtype=np.int64))
+                np.testing.assert_allclose(speeds[mode, offset], want["v_desired"], rtol=1e-6)
+    np.testing.assert_array_equal(speeds["encoded", 0.0], speeds["encoded", 2.0])
+    np.testing.assert_array_equal(speeds["encoded", 0.0], speeds["commanded", 0.0])
+    assert np.abs(speeds["commanded", 2.0] - speeds["commanded", 0.0]).max() > 1e-3
+    with pytest.raises(ValueError, match="desired_speed_score"):
+        make("TAE-Stress-v0", desired_speed_score="prior")
