@@ -8,6 +8,10 @@ vehicles' realized time headways (steady following, 0-6 s) and TAE's log-normal 
 mean time headway of the TAE vehicles against the realized one; with ``--intention``, the commanded lane changes
 against those done), and the ego's risky (minimum distance < 0.5 m) and collision rates with Wilson 95% intervals.
 
+Both report the TAE traffic's speed stability (the share of TAE vehicle-frames below 15 m/s, and the mean TAE
+speed in the last second against the one at 10 s; give ``--env-config '{"duration": 120}'`` for long episodes)
+and the TAE control share with every override counted by kind.
+
     python -m benchmarks.closed_loop realism --episodes 200 --json benchmarks/results/closed_loop_realism.json
     python -m benchmarks.closed_loop sweep --episodes 100 --json benchmarks/results/closed_loop_sweep.json
     python -m benchmarks.closed_loop sweep --episodes 50 --intention left \
@@ -33,6 +37,7 @@ from benchmarks.report import header, publish
 from generators.labels import INTENTIONS
 from generators.model_store import checkpoint_identity
 from tae_env.config import json_dict_arg
+from tae_env.metrics import SLOW_SPEED_MPS
 
 OFFSETS = (-3.0, -2.0, -1.0, 0.0, 0.5, 1.0, 1.5)
 SUMMARY_KEYS = (
@@ -51,6 +56,8 @@ SUMMARY_KEYS = (
     "lane_changes_done",
     "decision_lane_changes",
     "tae_vehicle_km",
+    "tae_slow_share",
+    "tae_mean_speed_by_second",
     "mean_time_headway",
     "time_headway_samples",
     "frames",
@@ -110,6 +117,26 @@ def lane_change_rates(eps: list[dict]) -> dict:
     }
 
 
+def speed_stability(eps: list[dict], warm_up_s: int = 10) -> dict:
+    """Whether the TAE traffic of episodes ``eps`` holds its speed: the share of TAE vehicle-frames below
+    ``SLOW_SPEED_MPS``, and the mean TAE speed (m/s, over episodes) in the episodes' last second against the one in
+    second ``warm_up_s``."""
+    frames = sum(e["tae_designated_steps"] for e in eps)
+    slow = sum(e["tae_slow_share"] * e["tae_designated_steps"] for e in eps)
+    last = min(len(e["tae_mean_speed_by_second"]) for e in eps) - 1
+    early = float(np.nanmean([e["tae_mean_speed_by_second"][warm_up_s] for e in eps]))
+    late = float(np.nanmean([e["tae_mean_speed_by_second"][last] for e in eps]))
+    return {
+        "slow_speed_mps": SLOW_SPEED_MPS,
+        "slow_vehicle_step_share": slow / max(frames, 1),
+        "mean_speed_at_warm_up_mps": early,
+        "warm_up_s": warm_up_s,
+        "mean_speed_at_end_mps": late,
+        "end_s": last + 1,
+        "end_over_warm_up": late / early,
+    }
+
+
 def realism(args: argparse.Namespace) -> dict:
     from tae_env.tae_policy import load_model
 
@@ -155,6 +182,7 @@ def realism(args: argparse.Namespace) -> dict:
         "offroad_vehicle_step_share": offroad,
         "lane_changes_per_episode": float(np.mean([e["lane_changes_done"] for e in eps])),
         "lane_change_rates": lane_change_rates(eps),
+        "speed_stability": speed_stability(eps),
         "ego_collision_rate": float(np.mean([e["collision"] for e in eps])),
         "ego_risky_rate": float(np.mean([e["risky"] for e in eps])),
         "headway": {
@@ -221,6 +249,7 @@ def sweep(args: argparse.Namespace) -> dict:
                 "min_ttc_median_s": float(np.median([e["min_ttc"] for e in group])),
                 "lane_changes_per_episode": float(np.mean([e["lane_changes_done"] for e in group])),
                 "lane_change_rates": lane_change_rates(group),
+                "speed_stability": speed_stability(group),
             }
         )
     hw = [r["mean_time_headway_s"] for r in rows]

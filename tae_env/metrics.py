@@ -44,6 +44,8 @@ if TYPE_CHECKING:
 
 RECENT_LANE_CHANGE_S = 2.0
 LATERAL_MOTION_MPS = 0.3
+#: m/s: TAE vehicle-frames below this speed count in ``tae_slow_share`` (jams of unstable car following).
+SLOW_SPEED_MPS = 15.0
 HEADWAY_BINS_S = np.linspace(0.0, 6.0, 61)
 
 
@@ -95,6 +97,8 @@ class EpisodeMetrics:
         self.tae_steps = 0  # vehicle-frames of TAE vehicles following TAE's plan unchanged
         self.tae_designated_steps = 0  # vehicle-frames of vehicles designated TAE
         self.tae_distance_m = 0.0  # m driven by the TAE vehicles (not crashed), summed over vehicles
+        self.tae_slow_steps = 0  # TAE vehicle-frames below SLOW_SPEED_MPS
+        self.tae_speed_by_second: list[list[float]] = []  # per second of the episode: [speed sum (m/s), frames]
         self.fallbacks: Counter = Counter()  # TAE vehicle-steps not following their TAE plan, by reason
         self.overrides: Counter = Counter()  # TAE vehicle-steps following a plan the env changed, by kind
         self.infeasible_intentions = 0
@@ -116,6 +120,16 @@ class EpisodeMetrics:
     @property
     def risky_any_pair(self) -> bool:
         return self.min_pair_distance < self.risky_distance
+
+    def add_tae_speeds(self, time_s: float, speeds: np.ndarray) -> None:
+        """Record one frame's speeds (m/s) of the live TAE vehicles at ``time_s`` (s since reset): the share below
+        ``SLOW_SPEED_MPS`` and the mean per second of the episode (traffic that holds its speed, or decays)."""
+        self.tae_slow_steps += int(np.count_nonzero(speeds < SLOW_SPEED_MPS))
+        second = int(time_s + 1e-9)
+        while len(self.tae_speed_by_second) <= second:
+            self.tae_speed_by_second.append([0.0, 0])
+        self.tae_speed_by_second[second][0] += float(speeds.sum())
+        self.tae_speed_by_second[second][1] += len(speeds)
 
     def add_headways(self, headways: np.ndarray) -> None:
         """Record steady-following time headways (s) of TAE vehicles at one 10 Hz sample."""
@@ -155,6 +169,8 @@ class EpisodeMetrics:
             "decision_lane_changes": self.decision_lane_changes,
             "decision_aborts": self.decision_aborts,
             "tae_vehicle_km": self.tae_distance_m / 1000.0,
+            "tae_slow_share": self.tae_slow_steps / max(self.tae_designated_steps, 1),
+            "tae_mean_speed_by_second": [total / n if n else float("nan") for total, n in self.tae_speed_by_second],
             "mean_time_headway": self.headway_sum / self.headway_n if self.headway_n else float("nan"),
             "time_headway_samples": self.headway_n,
             "time_headway_hist": {"bins_s": HEADWAY_BINS_S.tolist(), "counts": self.headway_counts.tolist()},

@@ -80,6 +80,7 @@ def step_background(scene: Scene, dt: float) -> None:
     m = scene.metrics
     m.tae_designated_steps += len(bg_tae)
     m.tae_distance_m += float(s.speed[bg_tae].sum()) * dt
+    m.add_tae_speeds(scene.time_s, s.speed[bg_tae])
     reason, override = reason[bg_tae], override[bg_tae]
     counts = np.bincount(reason, minlength=len(FALLBACK_REASONS)).tolist()
     for k in range(1, len(counts)):

@@ -145,10 +145,14 @@ def test_step_and_episode_info_names():
         "mean_time_headway",
         "behaviors",
         "fallbacks",
+        "overrides",
+        "tae_slow_share",
         *surrogate_safety.EPISODE_KEYS,
     ):
         assert key in m
     assert truncated and m["frames"] == 30
+    speeds = m["tae_mean_speed_by_second"]  # 30 frames at 10 Hz: seconds 0, 1, 2
+    assert len(speeds) == 3 and all(5.0 < v < 40.0 for v in speeds) and 0.0 <= m["tae_slow_share"] <= 1.0
 
 
 def test_behavior_programs_set_the_latents():
