@@ -35,8 +35,8 @@ class AdversaryTrainConfig:
     n_envs: int = field(default=1, metadata={"help": "envs stepped in process (default 1)", "metavar": "E"})
     n_steps: int = field(default=128, metadata={"help": "PPO rollout steps per slot (default 128)", "metavar": "T"})
     env_id: str = field(
-        default="TAE-Stress-v0",
-        metadata={"help": "underlying env: TAE-Stress-v0 or TAE-Stress-Merge-v0 (default v0)", "flag": "--env"},
+        default="TAE-Stress-v1",
+        metadata={"help": "underlying env: TAE-Stress-v1 or TAE-Stress-Merge-v1 (default v0)", "flag": "--env"},
     )
     config: dict = field(
         default_factory=dict,

@@ -1,7 +1,7 @@
 """Evaluate an ego policy over fixed seeds: collision, at-fault and risky rates (Wilson 95 % intervals), mean speed
 and distance travelled (t intervals). The same seeds serve every policy compared (common random numbers).
 
-    tae-stress eval-agent --policy idm --env TAE-Stress-v0 --behavior sweep --offset 1.5 --episodes 200 --json r.json
+    tae-stress eval-agent --policy idm --env TAE-Stress-v1 --behavior sweep --offset 1.5 --episodes 200 --json r.json
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ class AgentEvalConfig:
     """
 
     policy: str
-    env: str = "TAE-Stress-v0"
+    env: str = "TAE-Stress-v1"
     behavior: Any = None
     episodes: int = 100
     seed: int = 0
@@ -75,7 +75,7 @@ def _make_env(cfg: AgentEvalConfig) -> tuple[Any, Any]:
     try:
         env = gym.make(cfg.env, config=dict(cfg.config)) if cfg.config else gym.make(cfg.env)
     except gym.error.Error as exc:
-        raise BadInput(f"cannot make env {cfg.env!r} ({exc}); use TAE-Stress-v0, TAE-Stress-Merge-v0 or a "
+        raise BadInput(f"cannot make env {cfg.env!r} ({exc}); use TAE-Stress-v1, TAE-Stress-Merge-v1 or a "
                          "highway-env id such as highway-v0") from exc  # fmt: skip
     return env, make_policy(cfg.policy, cfg.replay_cache_dir)
 

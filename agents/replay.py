@@ -215,17 +215,17 @@ def episode_identity(env) -> tuple[str, dict]:
         raise BadInput(f"the replay ego needs a TAE-Stress env ({', '.join(ENV_IDS)}), not {type(base).__name__}")
     spec = getattr(base, "spec", None)
     env_id = spec.id if spec is not None and spec.id in ids else ids[0]
-    return env_id, {k: base.config[k] for k in default_config(base.SCENARIO)}
+    return env_id, {k: base.config[k] for k in default_config(base.SCENARIO, base.VERSION)}
 
 
 def _normalized(env_id: str, config: dict) -> dict:
     """The full validated config of ``env_id`` without the behavior program (the reference always uses ``sample``)."""
     from tae_env import ENV_IDS
-    from tae_env.config import validate_config
+    from tae_env.config import env_version, validate_config
 
     if env_id not in ENV_IDS:
         raise BadInput(f"the replay ego needs a TAE-Stress env ({', '.join(ENV_IDS)}), not {env_id!r}")
-    cfg = validate_config(dict(config), "merge" if "Merge" in env_id else "highway")
+    cfg = validate_config(dict(config), "merge" if "Merge" in env_id else "highway", env_version(env_id))
     cfg.pop("behavior")
     return cfg
 
@@ -234,13 +234,13 @@ def reference_key(env_id: str, config: dict) -> str:
     """A 16-hex-digit key of the reference traffic of (``env_id``, ``config``): the env id, the validated config
     (behavior left out), the TAE checkpoint's sha256 and the package version."""
     from generators import __version__
-    from generators.model_store import checkpoint_identity
+    from tae_env.config import env_checkpoint_identity
 
     cfg = _normalized(env_id, config)
     ident = {
         "env": env_id,
         "config": cfg,
-        "checkpoint_sha256": checkpoint_identity(cfg.get("checkpoint"))["sha256"],
+        "checkpoint_sha256": env_checkpoint_identity(env_id, cfg.get("checkpoint"))["sha256"],
         "package_version": __version__,
     }
     text = json.dumps(ident, sort_keys=True, default=repr)

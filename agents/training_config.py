@@ -23,7 +23,7 @@ import numpy as np
 import tae_env
 from generators.errors import BadInput
 from generators.field_options import add_options, option_fields, option_flag, option_values
-from tae_env.config import BEHAVIOR_PROGRAMS, json_dict_arg, validate_config
+from tae_env.config import BEHAVIOR_PROGRAMS, env_version, json_dict_arg, validate_config
 
 ALGOS = ("ppo", "dqn")
 #: TAE-Stress env ids (the ``behavior`` and ``curriculum`` options apply to these only).
@@ -125,10 +125,10 @@ class TrainAgentConfig:
     )
     algo: str = field(default="ppo", metadata={"help": "learning algorithm (default ppo)", "choices": ALGOS})
     env_id: str = field(
-        default="TAE-Stress-v0",
+        default="TAE-Stress-v1",
         metadata={
-            "help": "env id: TAE-Stress-v0, TAE-Stress-Merge-v0, or a highway-env id such as highway-fast-v0 "
-            "(IDM traffic, the baseline) (default TAE-Stress-v0)",
+            "help": "env id: TAE-Stress-v1, TAE-Stress-Merge-v1, or a highway-env id such as highway-fast-v0 "
+            "(IDM traffic, the baseline) (default TAE-Stress-v1)",
             "flag": "--env",
         },
     )
@@ -279,7 +279,7 @@ class TrainAgentConfig:
                 raise _bad("curriculum", True, f"False for {self.env_id} (the curriculum is TAE-Stress only)")
             return
         try:
-            full = validate_config(self.env_config(), _scenario(self.env_id))
+            full = validate_config(self.env_config(), _scenario(self.env_id), env_version(self.env_id))
         except ValueError as exc:
             raise BadInput(
                 f"TrainAgentConfig.config (--env-config) is not a valid {self.env_id} config: {exc}"
@@ -314,7 +314,7 @@ class TrainAgentConfig:
         """The full, validated behavior spec of a TAE-Stress env (None for other envs)."""
         if not self.is_tae:
             return None
-        return validate_config(self.env_config(), _scenario(self.env_id))["behavior"]
+        return validate_config(self.env_config(), _scenario(self.env_id), env_version(self.env_id))["behavior"]
 
     def to_json(self) -> dict[str, Any]:
         """The config as a JSON-ready dict."""

@@ -361,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.modes is not None and not runs:
             parser.error("mode adversary needs --model")
         modes += list(runs)
-    env_id = cfg.get("env_id", "TAE-Stress-v0")
+    env_id = cfg.get("env_id", "TAE-Stress-v1")
     seeds = list(range(args.seed, args.seed + args.episodes))
     tasks = []
     for mode in modes:

@@ -35,8 +35,7 @@ from agents.rollouts import IDM_EGO, idm_ego_env, play_episode, run_tasks
 from agents.statistics import wilson_interval
 from benchmarks.report import header, publish
 from generators.labels import INTENTIONS
-from generators.model_store import checkpoint_identity
-from tae_env.config import json_dict_arg
+from tae_env.config import env_checkpoint_identity, env_version, json_dict_arg
 from tae_env.metrics import SLOW_SPEED_MPS
 
 OFFSETS = (-3.0, -2.0, -1.0, 0.0, 0.5, 1.0, 1.5)
@@ -144,7 +143,7 @@ def realism(args: argparse.Namespace) -> dict:
     t0 = time.perf_counter()
     eps = run_tasks(run_episode, tasks, workers=args.workers, desc="sample episodes")
     wall = time.perf_counter() - t0
-    model, _ = load_model(args.checkpoint)
+    model, _ = load_model(args.checkpoint, env_version(args.env))
     bins = np.asarray(eps[0]["headway_bins_s"])
     counts = np.sum([e["headway_counts"] for e in eps], axis=0).astype(float)
     realized = counts / counts.sum()
@@ -166,7 +165,7 @@ def realism(args: argparse.Namespace) -> dict:
         **header("closed_loop", None),
         "mode": "realism",
         "env": args.env,
-        "checkpoint": checkpoint_identity(args.checkpoint),
+        "checkpoint": env_checkpoint_identity(args.env, args.checkpoint),
         "ego": IDM_EGO,
         "episodes": len(eps),
         "seeds": [args.seed, args.seed + args.episodes - 1],
@@ -260,7 +259,7 @@ def sweep(args: argparse.Namespace) -> dict:
         "mode": "sweep",
         "intention": args.intention,
         "env": args.env,
-        "checkpoint": checkpoint_identity(args.checkpoint),
+        "checkpoint": env_checkpoint_identity(args.env, args.checkpoint),
         "ego": IDM_EGO,
         "seeds": [args.seed, args.seed + args.episodes - 1],
         "wall_s": wall,
@@ -290,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="mode", required=True)
     for name in ("realism", "sweep"):
         p = sub.add_parser(name)
-        p.add_argument("--env", default="TAE-Stress-v0")
+        p.add_argument("--env", default="TAE-Stress-v1")
         p.add_argument("--episodes", type=int, default=200 if name == "realism" else 100, help="episodes per setting")
         p.add_argument("--seed", type=int, default=0, help="first seed")
         p.add_argument("--workers", type=int, default=2, help="worker processes")

@@ -282,7 +282,7 @@ def markdown(result: dict) -> str:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--env", default="TAE-Stress-v0", help="TAE-Stress env id (default: %(default)s)")
+    p.add_argument("--env", default="TAE-Stress-v1", help="TAE-Stress env id (default: %(default)s)")
     p.add_argument("--env-config", help="extra env config as JSON (not idm_share / policy_frequency / ego)")
     p.add_argument("--episodes", type=int, default=20, help="episodes per traffic kind, same seeds (%(default)s)")
     p.add_argument("--seed", type=int, default=0, help="first episode seed, and the first DPGMM seed (%(default)s)")

@@ -1,11 +1,11 @@
 """Evaluate ego policies on IDM traffic and on the aggressiveness sweep over the same seeds, as one table.
 
-The IDM traffic is TAE-Stress-v0 with ``idm_share`` 1: the same road, density and frequencies, with every
+The IDM traffic is TAE-Stress-v1 with ``idm_share`` 1: the same road, density and frequencies, with every
 background vehicle driven by highway-env's IDM+MOBIL model (array implementation).
 
-    tae-stress train-agent --algo ppo --env TAE-Stress-v0 --env-config '{"idm_share": 1.0}' --timesteps 80000 \\
+    tae-stress train-agent --algo ppo --env TAE-Stress-v1 --env-config '{"idm_share": 1.0}' --timesteps 80000 \\
         --seed 0 --eval-freq 20000 --eval-episodes 5 --out runs/ppo-idm
-    tae-stress train-agent --algo ppo --env TAE-Stress-v0 --behavior sample --curriculum --timesteps 80000 \\
+    tae-stress train-agent --algo ppo --env TAE-Stress-v1 --behavior sample --curriculum --timesteps 80000 \\
         --seed 0 --eval-freq 20000 --eval-episodes 5 --out runs/ppo-tae
     python -m benchmarks.ego_experiment --policies runs/ppo-idm/model.zip runs/ppo-tae/model.zip idm \\
         --episodes 50 --json benchmarks/results/ego_experiment_80k.json

@@ -16,7 +16,7 @@ with intervals, whether the IS estimate's interval covers the reference, and the
 terms against the naive variance p (1 - p) at the reference rate (their ratio is the factor by which IS needs
 fewer episodes).
 
-    tae-stress bench importance --env TAE-Stress-Merge-v0 --shift 0.6 --episodes 400 --reference-episodes 4000 \\
+    tae-stress bench importance --env TAE-Stress-Merge-v1 --shift 0.6 --episodes 400 --reference-episodes 4000 \\
         --json benchmarks/results/importance.json
 """
 
@@ -169,7 +169,7 @@ def markdown(result: dict) -> str:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--env", default="TAE-Stress-Merge-v0", help="TAE-Stress env id (default: %(default)s)")
+    p.add_argument("--env", default="TAE-Stress-Merge-v1", help="TAE-Stress env id (default: %(default)s)")
     p.add_argument("--shift", type=float, default=0.6, help="proposal tilt, sigma toward aggressive (%(default)s)")
     p.add_argument(
         "--tilted",

@@ -1,6 +1,6 @@
 """Soak benchmark: step the default env for a long run across resets; count exceptions and resident-memory growth.
 
-Steps ``gym.make(ENV)`` (default ``TAE-Stress-v0`` at its default config) with seeded random actions; when an
+Steps ``gym.make(ENV)`` (default ``TAE-Stress-v1`` at its default config) with seeded random actions; when an
 episode ends it resets with the next seed (``--seed``, ``--seed + 1``, ...). An exception in ``step`` or ``reset``
 is caught, counted and kept with its traceback, and the run goes on from a reset with the next seed; none is
 allowed. Resident memory (RSS, from ``/proc/self/statm``, after a garbage collection) is sampled once the warm-up
@@ -30,7 +30,7 @@ from benchmarks.report import header
 from generators.atomic_io import atomic_write_json
 from generators.errors import BadInput
 
-DEFAULT_ENV = "TAE-Stress-v0"
+DEFAULT_ENV = "TAE-Stress-v1"
 DEFAULT_STEPS = 100_000
 DEFAULT_JSON = "benchmarks/results/soak.json"
 #: Share of the steps run before the first memory sample.
@@ -150,17 +150,17 @@ def soak(
     }
 
 
-def describe_run(argv: list[str] | None) -> dict[str, Any]:
-    """The self-describing fields of a result: command, package version, the bundled checkpoint (which the env's
-    default config drives), machine, date (UTC)."""
-    from generators.model_store import checkpoint_identity
+def describe_run(argv: list[str] | None, env_id: str = DEFAULT_ENV) -> dict[str, Any]:
+    """The self-describing fields of a result: command, package version, the bundled checkpoint of ``env_id``
+    (which its default config drives), machine, date (UTC)."""
+    from tae_env.config import env_checkpoint_identity
 
     described = header("soak", argv)  # benchmark, command, machine
     described["command"] = described["command"].strip()
     return {
         **described,
         "package_version": metadata.version("tae-stress"),
-        "checkpoint": checkpoint_identity(),
+        "checkpoint": env_checkpoint_identity(env_id),
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
 
@@ -169,7 +169,7 @@ def run(args: argparse.Namespace, argv: list[str] | None = None) -> dict[str, An
     """Soak with parsed ``args``, write ``args.json`` atomically and print a summary; returns the result."""
     measured = soak(args.steps, args.seed, args.warmup_fraction, args.env, progress=not args.no_progress)
     result = {
-        **describe_run(argv),
+        **describe_run(argv, args.env),
         **measured,
         "goals": {"exceptions": 0, "rss_growth_percent_below": RSS_GROWTH_GOAL_PERCENT},
     }

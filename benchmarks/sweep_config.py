@@ -60,7 +60,7 @@ class SweepConfig:
     Attributes:
         policy: ``idm``, ``keep-lane``, ``behavior-aware``, ``replay`` (the IDM+MOBIL ego's ``sample``-traffic
             trajectory of each seed, replayed without reacting: :mod:`agents.replay`) or the path of an SB3 ``.zip``.
-        env: ``TAE-Stress-v0`` or ``TAE-Stress-Merge-v0``.
+        env: ``TAE-Stress-v1`` or ``TAE-Stress-Merge-v1``.
         env_config: extra env config (not ``behavior``: the sweep sets it per setting).
         episodes: episodes per setting, seeds ``seed`` ... ``seed + episodes - 1``.
         offsets: aggressiveness offsets (sigma); 0 is added if missing; sorted.
@@ -76,7 +76,7 @@ class SweepConfig:
             "replayed without reacting; prints the Table II analogue), or the path of an SB3 .zip (default idm)"
         },
     )
-    env: str = field(default="TAE-Stress-v0", metadata={"help": "TAE-Stress-v0 or TAE-Stress-Merge-v0"})
+    env: str = field(default="TAE-Stress-v1", metadata={"help": "TAE-Stress-v1 or TAE-Stress-Merge-v1"})
     env_config: dict = field(
         default_factory=dict,
         metadata={"help": "extra env config as JSON, e.g. '{\"vehicles_count\": 30}'", "parse": json_dict_arg},
@@ -133,9 +133,9 @@ class SweepConfig:
             raise BadInput(f"env_config must be a dict of env config keys, got {type(self.env_config).__name__}")
         if "behavior" in self.env_config:
             raise BadInput("the sweep sets the behavior program per setting: drop 'behavior' from the env config")
-        from tae_env.config import validate_config
+        from tae_env.config import env_version, validate_config
 
-        validate_config(self.env_config, "merge" if "Merge" in self.env else "highway")
+        validate_config(self.env_config, "merge" if "Merge" in self.env else "highway", env_version(self.env))
         offsets = tuple(self.offsets) if self.offsets is not None else ()
         if not offsets:
             raise BadInput("offsets is empty: give at least one aggressiveness offset, e.g. --offsets -1 0 1")

@@ -29,9 +29,9 @@ def make_header(config: SweepConfig) -> dict[str, Any]:
     import platform
 
     from generators.dataset import file_sha256
-    from generators.model_store import checkpoint_identity
+    from tae_env.config import env_checkpoint_identity
 
-    checkpoint = checkpoint_identity(config.env_config.get("checkpoint"))
+    checkpoint = env_checkpoint_identity(config.env, config.env_config.get("checkpoint"))
     return {
         "format": FORMAT,
         "config": config.to_dict(),

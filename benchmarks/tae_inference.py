@@ -3,7 +3,7 @@
 Times on ONE thread (torch and BLAS), all in one process:
 
 - the environment's replan: :meth:`tae_env.tae_policy.TAEPolicy.plan` (encode + decode of every TAE vehicle, with
-  the lane graph's static encoding cached per road, as the env runs it) in a TAE-Stress-v0 scene of N vehicles, for
+  the lane graph's static encoding cached per road, as the env runs it) in a TAE-Stress-v1 scene of N vehicles, for
   each inference backend (``cpu``, ``torchscript``, ``eager``), in rounds of 20 consecutive calls per backend; the
   acceptance figure is the ``cpu`` backend's median, and the first call of each burst (after the other backends'
   work, with colder caches) is reported apart;
@@ -66,13 +66,13 @@ def scene_tensors(agents: int, seed: int = 0) -> dict:
 
 
 def env_scene(agents: int, seed: int = 0, steps: int = 3) -> dict:
-    """A TAE-Stress-v0 scene with ``agents`` vehicles after ``steps`` env steps: the arrays a replan sees."""
+    """A TAE-Stress-v1 scene with ``agents`` vehicles after ``steps`` env steps: the arrays a replan sees."""
     import gymnasium as gym
 
     import tae_env  # noqa: F401
     from tae_env.traffic import TAE as TAE_KIND
 
-    env = gym.make("TAE-Stress-v0", config={"vehicles_count": agents}).unwrapped
+    env = gym.make("TAE-Stress-v1", config={"vehicles_count": agents}).unwrapped
     env.reset(seed=seed)
     for _ in range(steps):
         env.step(1)

@@ -1,8 +1,8 @@
-"""Benchmark: env steps per second of TAE-Stress-v0 against highway-env's highway-v0 and highway-fast-v0.
+"""Benchmark: env steps per second of TAE-Stress-v1 against highway-env's highway-v0 and highway-fast-v0.
 
 All envs run in one process, interleaved: each round gives every env ``--seconds`` of wall clock in turn (the order
 rotates between rounds), and the reported figure is the median steps/s over the rounds (every round's value is
-kept). TAE-Stress-v0 and highway-v0 run at the same config for each ``--counts`` vehicles count (4 lanes, 10 Hz
+kept). TAE-Stress-v1 and highway-v0 run at the same config for each ``--counts`` vehicles count (4 lanes, 10 Hz
 simulation, 1 Hz policy, 40 s episodes); highway-fast-v0 runs at its own defaults (20 vehicles, 3 lanes, 5 Hz
 simulation, 30 s episodes, collision checks of background vehicles off) as a second baseline for 20 vehicles. Every
 env gets the same ego actions (seeded random DiscreteMetaAction ints) and is reset with a seed from the same sequence
@@ -27,10 +27,10 @@ import numpy as np
 from benchmarks.report import header, publish
 from generators.errors import BadInput
 
-TAE_ENV = "TAE-Stress-v0"
+TAE_ENV = "TAE-Stress-v1"
 HIGHWAY_ENV = "highway-v0"
 HIGHWAY_FAST_ENV = "highway-fast-v0"
-#: Config shared by TAE-Stress-v0 and highway-v0 (plus vehicles_count).
+#: Config shared by TAE-Stress-v1 and highway-v0 (plus vehicles_count).
 COMMON_CONFIG = {"lanes_count": 4, "simulation_frequency": 10, "policy_frequency": 1, "duration": 40}
 #: Vehicles count of highway-fast-v0's defaults.
 FAST_VEHICLES = 20
@@ -41,19 +41,19 @@ TARGETS = (
 )
 NOTES = [
     "highway-v0 checks every vehicle pair for collisions each simulation step (highway-env's default); "
-    "highway-fast-v0 checks only the ego's collisions; TAE-Stress-v0 checks every pair with a broad phase.",
+    "highway-fast-v0 checks only the ego's collisions; TAE-Stress-v1 checks every pair with a broad phase.",
     "Reset time (when an episode ends) counts in the wall clock; the first reset of each env and env construction "
     "are not timed.",
     "Same ego actions for every env: seeded random DiscreteMetaAction ints; reset seeds from the same generator.",
-    "Rendering off; TAE-Stress-v0 uses 1 torch and BLAS thread (its default torch_threads) and its default "
+    "Rendering off; TAE-Stress-v1 uses 1 torch and BLAS thread (its default torch_threads) and its default "
     "inference backend (cpu).",
-    "TAE-Stress-v0 also ends an episode when the ego leaves the road (its offroad_terminal default True; "
+    "TAE-Stress-v1 also ends an episode when the ego leaves the road (its offroad_terminal default True; "
     "highway-env's is False); the episode ends per env are in terminated / truncated.",
 ]
 
 
 def env_cases(counts: Sequence[int]) -> list[dict[str, Any]]:
-    """The measured envs: TAE-Stress-v0 and highway-v0 per vehicles count, then highway-fast-v0 at its defaults."""
+    """The measured envs: TAE-Stress-v1 and highway-v0 per vehicles count, then highway-fast-v0 at its defaults."""
     cases = []
     for n in counts:
         config = {**COMMON_CONFIG, "vehicles_count": int(n)}
@@ -67,7 +67,7 @@ def _make_env(case: dict[str, Any]):
     import gymnasium as gym
     import highway_env
 
-    import tae_env  # noqa: F401  (registers TAE-Stress-v0)
+    import tae_env  # noqa: F401  (registers TAE-Stress-v1)
 
     gym.register_envs(highway_env)
     if case["config"] is None:
@@ -263,7 +263,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=8.0, help="wall-clock seconds per env and round (default 8)")
     parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds; the median is reported (default 5)")
     parser.add_argument(
-        "--counts", type=int, nargs="+", default=[20, 50], help="vehicles counts of TAE-Stress-v0 and highway-v0"
+        "--counts", type=int, nargs="+", default=[20, 50], help="vehicles counts of TAE-Stress-v1 and highway-v0"
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the ego actions and reset seeds (default 0)")
     parser.add_argument("--json", help="write the result here (atomically)")

@@ -98,9 +98,9 @@ def _cmd_eval_agent(args: argparse.Namespace) -> int:
     from tae_env import ENV_IDS
 
     if args.env in ENV_IDS:
-        from generators.model_store import checkpoint_identity
+        from tae_env.config import env_checkpoint_identity
 
-        result["checkpoint"] = checkpoint_identity((env_config or {}).get("checkpoint"))
+        result["checkpoint"] = env_checkpoint_identity(args.env, (env_config or {}).get("checkpoint"))
     print(markdown(result))
     if args.json:
         from generators.atomic_io import json_safe
@@ -170,7 +170,7 @@ def add_eval_agent_arguments(parser: argparse.ArgumentParser) -> None:
             "reacting), or the path of an SB3 .zip"
         ),
     )
-    parser.add_argument("--env", default="TAE-Stress-v0", help="TAE-Stress-v0, TAE-Stress-Merge-v0 or a highway-env id")
+    parser.add_argument("--env", default="TAE-Stress-v1", help="TAE-Stress-v1, TAE-Stress-Merge-v1 or a highway-env id")
     parser.add_argument(
         "--behavior", choices=["sample", "encode", "sweep"], default=None, help="behavior program (TAE-Stress envs)"
     )
@@ -188,12 +188,12 @@ def add_eval_agent_arguments(parser: argparse.ArgumentParser) -> None:
 def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
     """Describe ``tae-stress demo`` in ``parser`` and add its options (it sets ``func``)."""
     parser.description = (
-        "Run ONE episode of TAE-Stress-v0 (or TAE-Stress-Merge-v0) with a chosen behavior program for "
+        "Run ONE episode of TAE-Stress-v1 (or TAE-Stress-Merge-v1) with a chosen behavior program for "
         "the background vehicles and a simple ego, then print the final step's episode metrics as a markdown table "
         "and a summary of the behaviors (vehicles per controller and intention, aggressiveness range). With "
         "--video, frames are rendered every step and written as a GIF (Pillow) or MP4 (imageio)."
     )
-    parser.add_argument("--env", default="TAE-Stress-v0", help="env id: TAE-Stress-v0 or TAE-Stress-Merge-v0")
+    parser.add_argument("--env", default="TAE-Stress-v1", help="env id: TAE-Stress-v1 or TAE-Stress-Merge-v1")
     parser.add_argument(
         "--behavior",
         choices=["sample", "encode", "sweep", "fixed"],
@@ -272,7 +272,7 @@ def _options_and_runner(options: str, runner: str) -> Builder:
 BENCH_COMMANDS: tuple[tuple[str, str, Builder], ...] = (
     (
         "throughput",
-        "env steps/s of TAE-Stress-v0 against highway-v0 and highway-fast-v0",
+        "env steps/s of TAE-Stress-v1 against highway-v0 and highway-fast-v0",
         _bench_builder("benchmarks.throughput", 2, _cmd_bench_throughput),
     ),
     (
@@ -343,7 +343,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tae-stress",
         description="Stress-test driving planners and RL ego policies in highway-env traffic driven by TAE. "
-        "In Python: `import tae_env; gym.make('TAE-Stress-v0')`. Try one episode with `tae-stress demo`. "
+        "In Python: `import tae_env; gym.make('TAE-Stress-v1')`. Try one episode with `tae-stress demo`. "
         "Datasets for TAE: `tae-stress data synth` (synthetic highway-env population calibrated on NGSIM) and "
         "`tae-stress data import` (NGSIM, highD, car-following pairs).",
     )

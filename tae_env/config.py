@@ -53,8 +53,35 @@ DEFAULT_BEHAVIOR: dict[str, Any] = {
 }
 
 
-def default_config(scenario: str) -> dict[str, Any]:
-    """The default config of the ``highway`` or ``merge`` scenario (a fresh copy)."""
+#: Env versions and the defaults each changes from v0's (the checkpoint each bundles:
+#: :data:`generators.model_store.BUNDLED_CHECKPOINTS`).
+ENV_VERSIONS: dict[str, dict[str, Any]] = {
+    "v0": {},
+    "v1": {"lane_change_model": "decision", "desired_speed_score": "commanded"},
+}
+
+
+def env_version(env_id: str) -> str:
+    """The version (``"v0"``, ``"v1"``) of a TAE-Stress env id such as ``TAE-Stress-Merge-v1``."""
+    version = env_id.rsplit("-", 1)[-1]
+    if version not in ENV_VERSIONS:
+        raise BadInput(f"env id {env_id!r} names no TAE-Stress version; use one ending in {list(ENV_VERSIONS)}")
+    return version
+
+
+def env_checkpoint_identity(env_id: str, checkpoint: str | None = None) -> dict[str, str]:
+    """``{"path", "sha256"}`` of the TAE checkpoint env ``env_id`` drives with: ``checkpoint`` if given, else the
+    bundled one of the id's version (the current version's for ids that are not TAE-Stress ones)."""
+    from generators.model_store import DEFAULT_VERSION, checkpoint_identity, default_checkpoint_path
+
+    if checkpoint:
+        return checkpoint_identity(checkpoint)
+    tae_stress = env_id.startswith("TAE-Stress") and env_id.rsplit("-", 1)[-1] in ENV_VERSIONS
+    return checkpoint_identity(default_checkpoint_path(env_version(env_id) if tae_stress else DEFAULT_VERSION))
+
+
+def default_config(scenario: str, version: str = "v0") -> dict[str, Any]:
+    """The default config of the ``highway`` or ``merge`` scenario of env ``version`` (a fresh copy)."""
     cfg: dict[str, Any] = {
         # --- highway-env keys ---
         "observation": {"type": "Kinematics"},
@@ -108,6 +135,9 @@ def default_config(scenario: str) -> dict[str, Any]:
                 "duration": 20.0,
             }
         )
+    if version not in ENV_VERSIONS:
+        raise BadInput(f"env version {version!r} is not one of {list(ENV_VERSIONS)}")
+    cfg.update(copy.deepcopy(ENV_VERSIONS[version]))
     return cfg
 
 
@@ -205,9 +235,10 @@ def validate_behavior(spec: Any, vehicles_count: int, key: str = "behavior") -> 
     return out
 
 
-def validate_config(config: Mapping[str, Any] | None, scenario: str) -> dict[str, Any]:
-    """Merge ``config`` over the scenario defaults and validate every key; returns the full config."""
-    defaults = default_config(scenario)
+def validate_config(config: Mapping[str, Any] | None, scenario: str, version: str = "v0") -> dict[str, Any]:
+    """Merge ``config`` over the defaults of the scenario and env ``version`` and validate every key; returns the
+    full config."""
+    defaults = default_config(scenario, version)
     config = dict(config or {})
     unknown = sorted(set(config) - set(defaults))
     if unknown:

@@ -248,7 +248,7 @@ def behaviors_table(summary: Mapping[str, Any]) -> str:
 
 
 def run_demo(
-    env_id: str = "TAE-Stress-v0",
+    env_id: str = "TAE-Stress-v1",
     behavior: Mapping[str, Any] | None = None,
     ego: str = "idm",
     vehicles: int | None = None,

@@ -83,6 +83,7 @@ class _TAEStress:
     """
 
     SCENARIO = "highway"
+    VERSION = "v0"
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
 
     def __init__(self, config: dict | None = None, render_mode: str | None = None) -> None:
@@ -90,12 +91,12 @@ class _TAEStress:
             raise ValueError(
                 f"render_mode {render_mode!r} is not supported; use one of {self.metadata['render_modes']}"
             )
-        cfg = validate_config(config, self.SCENARIO)
-        self.model, self.model_metadata = load_model(cfg["checkpoint"])
+        cfg = validate_config(config, self.SCENARIO, self.VERSION)
+        self.model, self.model_metadata = load_model(cfg["checkpoint"], self.VERSION)
         if cfg["lane_change_model"] == "decision" and decision_of(self.model_metadata) is None:
             raise BadInput(
                 f"config['lane_change_model'] = 'decision' needs a checkpoint with a lane-change decision, and "
-                f"{cfg['checkpoint'] or 'the bundled checkpoint'} has none: train one with `tae-stress "
+                f"{cfg['checkpoint'] or 'the bundled v0 checkpoint'} has none: train one with `tae-stress "
                 "train-generator --lane-change-decision` or use lane_change_model 'gap_rule'"
             )
         self.scene: Scene | None = None
@@ -155,7 +156,7 @@ class _TAEStress:
         from tae_env.config import default_config
 
         base = super().default_config()  # highway-env's internal keys
-        base.update(default_config(cls.SCENARIO))
+        base.update(default_config(cls.SCENARIO, cls.VERSION))
         base.update({"controlled_vehicles": 1, "manual_control": False, "offscreen_rendering": None})
         return base
 
@@ -184,9 +185,9 @@ class _TAEStress:
         if unknown:
             raise ValueError(f"unknown reset options {unknown}; allowed: ['behavior', 'config']")
         if "config" in options:
-            merged = {k: v for k, v in self.config.items() if k in validate_config(None, self.SCENARIO)}
+            merged = {k: v for k, v in self.config.items() if k in validate_config(None, self.SCENARIO, self.VERSION)}
             merged.update(options["config"])
-            self.configure(validate_config(merged, self.SCENARIO))
+            self.configure(validate_config(merged, self.SCENARIO, self.VERSION))
         self._episode_behavior = (
             validate_behavior(options["behavior"], self.config["vehicles_count"], key="options.behavior")
             if "behavior" in options
@@ -389,7 +390,7 @@ class _TAEStress:
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
-        self.model, self.model_metadata = load_model(self.config["checkpoint"])
+        self.model, self.model_metadata = load_model(self.config["checkpoint"], self.VERSION)
         if self.scene is not None:
             _, _, self.scene.policy = self._assets(lambda: self.road.network)
 
@@ -522,3 +523,28 @@ class TAEStressMergeEnv(_TAEStress, MergeEnv):
             "lane_change_reward": float(action in (0, 2)) if np.ndim(action) == 0 else 0.0,
             "merging_speed_reward": merging,
         }
+
+
+class TAEStressEnvV1(TAEStressEnv):
+    """TAE-Stress-v1: as TAE-Stress-v0 (see :class:`TAEStressEnv`) with the latent governing the whole driver.
+
+    ## Version History
+    * v1: the bundled TAE is ``generators/data/tae_v1.safetensors`` (retrained on the population with a real long
+      tail, its rollout sampled on constant-acceleration substeps, with a score-conditioned lane-change decision);
+      defaults ``lane_change_model="decision"`` (TAE decides each free driver's lane changes, their timing and the
+      gaps it accepts; the env's gap formula is unused) and ``desired_speed_score="commanded"`` (a driver's desired
+      speed is decoded at the score its behavior program sets). Every other key is as in v0, which stays frozen
+      with its own checkpoint.
+    """
+
+    VERSION = "v1"
+
+
+class TAEStressMergeEnvV1(TAEStressMergeEnv):
+    """TAE-Stress-Merge-v1: TAE-Stress-Merge-v0's road with TAE-Stress-v1's drivers (see :class:`TAEStressEnvV1`).
+
+    ## Version History
+    * v1: as TAE-Stress-v1.
+    """
+
+    VERSION = "v1"

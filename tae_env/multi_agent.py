@@ -78,11 +78,16 @@ from pettingzoo import ParallelEnv
 
 from generators.errors import BadInput
 from tae_env.config import INTENTIONS
-from tae_env.env import OBSTACLE, TAEStressEnv, TAEStressMergeEnv
+from tae_env.env import OBSTACLE, TAEStressEnv, TAEStressEnvV1, TAEStressMergeEnv, TAEStressMergeEnvV1
 from tae_env.traffic import EGO, TAE
 
 #: The underlying envs by id.
-ENV_CLASSES = {"TAE-Stress-v0": TAEStressEnv, "TAE-Stress-Merge-v0": TAEStressMergeEnv}
+ENV_CLASSES = {
+    "TAE-Stress-v1": TAEStressEnvV1,
+    "TAE-Stress-Merge-v1": TAEStressMergeEnvV1,
+    "TAE-Stress-v0": TAEStressEnv,
+    "TAE-Stress-Merge-v0": TAEStressMergeEnv,
+}
 #: Default aggressiveness grid (prior sigma) of the action.
 AGGRESSIVENESS_LEVELS = np.linspace(-3.0, 3.0, 13)
 #: Neighbours in each observation, and how far (m) from the agent they are seen.
@@ -204,8 +209,8 @@ class AdversaryParallelEnv(ParallelEnv):
     See the module docstring for actions, observations, rewards and timing. Arguments: ``ego`` (an object with
     ``reset(env)`` and ``act(obs, env)``, e.g. an :class:`agents.policies.EgoPolicy`, or a zero-argument factory of
     one), ``k`` agents, ``config`` (the underlying env's
-    config), ``render_mode`` (None, ``"rgb_array"`` or ``"human"``), ``env_id`` (TAE-Stress-v0 or
-    TAE-Stress-Merge-v0), ``reward_weights`` (:class:`RewardWeights` or a dict), ``levels`` and
+    config), ``render_mode`` (None, ``"rgb_array"`` or ``"human"``), ``env_id`` (TAE-Stress-v1 or
+    TAE-Stress-Merge-v1), ``reward_weights`` (:class:`RewardWeights` or a dict), ``levels`` and
     ``max_aggressiveness`` (the action's aggressiveness grid), ``neighbours`` in the observation.
     """
 
@@ -223,7 +228,7 @@ class AdversaryParallelEnv(ParallelEnv):
         config: Mapping[str, Any] | None = None,
         render_mode: str | None = None,
         *,
-        env_id: str = "TAE-Stress-v0",
+        env_id: str = "TAE-Stress-v1",
         reward_weights: RewardWeights | Mapping[str, float] | None = None,
         levels: int = len(AGGRESSIVENESS_LEVELS),
         max_aggressiveness: float = float(AGGRESSIVENESS_LEVELS[-1]),

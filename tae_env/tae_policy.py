@@ -108,11 +108,13 @@ def inference_threads(threads: int | None, torch_too: bool = True) -> Iterator[N
             _ACTIVE_LIMITS.pop()
 
 
-def load_model(checkpoint: str | Path | None) -> tuple[TAE, dict]:
-    """The TAE of ``checkpoint`` (None = bundled default), loaded once per process and shared read-only."""
-    from generators.model_store import default_checkpoint_path, load
+def load_model(checkpoint: str | Path | None, version: str | None = None) -> tuple[TAE, dict]:
+    """The TAE of ``checkpoint`` (None = the bundled one of env ``version``, default the current version), loaded
+    once per process and shared read-only."""
+    from generators.model_store import DEFAULT_VERSION, default_checkpoint_path, load
 
-    key = str(Path(checkpoint).resolve()) if checkpoint else str(default_checkpoint_path())
+    bundled = default_checkpoint_path(version or DEFAULT_VERSION)
+    key = str(Path(checkpoint).resolve()) if checkpoint else str(bundled)
     if key not in _MODELS:
         model, meta = load(key)
         if model.vanilla:

@@ -116,14 +116,14 @@ def test_throughput_benchmark_tiny_run():
     result = measure_throughput(seconds=0.5, rounds=1, counts=[5], seed=0, log=None)
     assert set(result) >= {"settings", "notes", "runs", "targets"}
     envs = {(r["env"], r["vehicles"]) for r in result["runs"]}
-    assert envs == {("TAE-Stress-v0", 5), ("highway-v0", 5), ("highway-fast-v0", 20)}
+    assert envs == {("TAE-Stress-v1", 5), ("highway-v0", 5), ("highway-fast-v0", 20)}
     for run in result["runs"]:
         assert len(run["steps_per_s_rounds"]) == 1 and run["steps_per_s_median"] > 0 and run["steps"] > 0
-    tae = next(r for r in result["runs"] if r["env"] == "TAE-Stress-v0")
+    tae = next(r for r in result["runs"] if r["env"] == "TAE-Stress-v1")
     assert tae["ratio_to_highway_v0"] > 0 and tae["ratio_to_highway_fast_v0"] is None
     assert all(t["pass"] is None for t in result["targets"])  # 20 and 50 vehicles were not measured
     table = markdown_table(result)
-    assert "| TAE-Stress-v0 | 5 |" in table and "every vehicle pair" in table
+    assert "| TAE-Stress-v1 | 5 |" in table and "every vehicle pair" in table
 
 
 def test_throughput_rejects_bad_settings():

@@ -28,8 +28,11 @@ def make(env_id: str, **config):
 @pytest.mark.parametrize("env_id", IDS)
 def test_gymnasium_check_env_with_warnings_as_errors(env_id):
     with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*is out of date.*")  # gymnasium's note on the frozen v0 ids
+        env = make(env_id)
+    with warnings.catch_warnings():
         warnings.simplefilter("error")
-        check_env(make(env_id))
+        check_env(env)
 
 
 @pytest.mark.parametrize("env_id", IDS)
@@ -498,3 +501,17 @@ def test_desired_speed_can_be_decoded_with_the_commanded_score():
     assert np.abs(speeds["commanded", 2.0] - speeds["commanded", 0.0]).max() > 1e-3
     with pytest.raises(ValueError, match="desired_speed_score"):
         make("TAE-Stress-v0", desired_speed_score="prior")
+
+
+def test_v1_drives_with_its_own_checkpoint_and_the_latent_governed_defaults():
+    """v1 defaults to TAE's lane-change decision and desired speeds at the commanded score, with the v1 checkpoint;
+    v0 keeps the gap rule, encoded desired speeds and its own checkpoint."""
+    from generators.model_store import default_checkpoint_path
+    from tae_env.tae_policy import load_model
+
+    v1, v0 = make("TAE-Stress-v1"), make("TAE-Stress-v0")
+    assert (v1.config["lane_change_model"], v1.config["desired_speed_score"]) == ("decision", "commanded")
+    assert (v0.config["lane_change_model"], v0.config["desired_speed_score"]) == ("gap_rule", "encoded")
+    assert v1.model is load_model(default_checkpoint_path("v1"))[0]
+    assert v0.model is load_model(default_checkpoint_path("v0"))[0] and v0.model is not v1.model
+    assert v1.model.cfg.kinematic_sampling and v1.model_metadata["lane_change_decision"]

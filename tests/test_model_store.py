@@ -1,4 +1,4 @@
-"""The package ships one checkpoint; older defaults come out of git history."""
+"""The package ships one checkpoint per env version; older defaults come out of git history."""
 
 import hashlib
 import shutil
@@ -8,17 +8,27 @@ from pathlib import Path
 import pytest
 
 from generators.checkpoint import load_checkpoint
-from generators.model_store import checkpoint_identity, default_checkpoint_path
+from generators.model_store import (
+    BUNDLED_CHECKPOINTS,
+    bundled_checkpoint_shas,
+    checkpoint_identity,
+    default_checkpoint_path,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 # the commit that last held the earlier defaults, as the model_store docstring names it
 HISTORY_COMMIT = "a90defe"
 
 
-def test_only_the_default_checkpoint_ships():
+def test_only_the_env_versions_checkpoints_ship():
+    """v1's checkpoint is the default; v0 keeps its own (package 0.3.0's), so its traffic stays frozen."""
     shipped = sorted(p.name for p in default_checkpoint_path().parent.glob("*.safetensors"))
-    assert shipped == ["tae_default.safetensors"]
-    assert default_checkpoint_path().stat().st_size <= 5 * 1024 * 1024
+    assert shipped == sorted(Path(p).name for p in BUNDLED_CHECKPOINTS.values())
+    assert default_checkpoint_path() == default_checkpoint_path("v1")
+    shas = bundled_checkpoint_shas()
+    assert shas["v0"].startswith("37563401") and shas["v1"] != shas["v0"]
+    for version in BUNDLED_CHECKPOINTS:
+        assert default_checkpoint_path(version).stat().st_size <= 5 * 1024 * 1024
 
 
 def test_checkpoint_identity_hashes_the_file_it_names(tmp_path):

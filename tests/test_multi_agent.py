@@ -201,7 +201,8 @@ def test_forced_ego_collision_rewards(ahead, sign):
 
 
 def test_forced_near_miss_rewards_every_adversary_once():
-    env = small_env(ego="keep-lane")
+    # reward bookkeeping on a hand-placed scene; v0's frozen traffic keeps the placed vehicle pulling away
+    env = small_env(ego="keep-lane", env_id="TAE-Stress-v0")
     env.reset(seed=0)
     agent = env.agents[0]
     place(env, env.rows[agent], 0, 5.3)  # 0.3 m bumper gap, same speed
@@ -327,7 +328,10 @@ def test_train_adversary_smoke_saves_reloads_and_benchmarks(tmp_path, capsys):
     assert result["best_sweep"] == "sweep +1.5"
     assert result["comparison"]["adversary"]["realism_reference_mode"] == "sweep +1.5"
     sweep_episodes = result["episodes"]["sweep +1.5"]
-    assert all(e["aggressiveness_mean"] > 0.5 for e in sweep_episodes)  # the sweep's offset is in effect
+    sample_episodes = result["episodes"]["sample"]
+    # the sweep's offset is in effect: +1.5 sigma over the encoded scores, against draws from the prior
+    sweep_mean = np.mean([e["aggressiveness_mean"] for e in sweep_episodes])
+    assert sweep_mean > np.mean([e["aggressiveness_mean"] for e in sample_episodes]) + 0.5
     assert result["settings"]["k"] == 2 and result["command"].startswith("python -m benchmarks.adversary")
     for summary in result["modes"].values():
         assert summary["episodes"] == 2 and summary["steps_per_s"] > 0

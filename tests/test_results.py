@@ -1,4 +1,5 @@
-"""benchmarks/results/ holds only current results of the bundled checkpoint, each naming how it was made."""
+"""benchmarks/results/ holds only current results of the bundled checkpoints (v1's, or frozen v0's), each naming
+how it was made."""
 
 import json
 import re
@@ -6,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from generators.model_store import checkpoint_identity
+from generators.model_store import bundled_checkpoint_shas
 
 RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
 FACTS = ("command", "package_version", "checkpoint_sha256", "machine", "date")
@@ -34,8 +35,8 @@ def test_every_result_names_its_command_version_checkpoint_machine_and_date(path
         assert set(FACTS) <= set(facts) and set(facts["basis"]) >= set(FACTS)
     assert facts["command"] and re.match(r"\d{4}-\d\d-\d\d", facts["date"])
     assert facts["package_version"] or facts.get("package_version_at_commit")
-    assert facts["checkpoint_sha256"] == checkpoint_identity()["sha256"], (
-        f"{path.name} was made with another checkpoint than the bundled one; rerun it or remove it"
+    assert facts["checkpoint_sha256"] in bundled_checkpoint_shas().values(), (
+        f"{path.name} was made with another checkpoint than the bundled ones; rerun it or remove it"
     )
 
 

@@ -31,7 +31,7 @@ def test_soak_writes_a_self_describing_result(tmp_path):
     assert result["command"] == f"python -m benchmarks.soak --steps 300 --seed 3 --no-progress --json {out}"
     assert result["package_version"] and result["date"].endswith("+00:00") and result["machine"]["cpus"] >= 1
     assert result["checkpoint"]["sha256"] == checkpoint_identity()["sha256"]
-    assert result["env_id"] == "TAE-Stress-v0" and result["steps"] == 300 and result["warmup_steps"] == 15
+    assert result["env_id"] == "TAE-Stress-v1" and result["steps"] == 300 and result["warmup_steps"] == 15
     assert result["resets"] >= 1 and result["exceptions"] == 0 and result["exception_records"] == []
     rss = result["rss_bytes"]
     assert rss["after_warmup"] > 0 and rss["end"] > 0 and rss["trace"][0] == [15, rss["after_warmup"]]

@@ -169,7 +169,7 @@ def test_resume_refuses_a_foreign_directory(tmp_path: Path) -> None:
     ("kw", "match"),
     [
         ({"algo": "a2c"}, r"algo \(--algo\) = 'a2c' .*\('ppo', 'dqn'\)"),
-        ({"env_id": "NoSuchEnv-v0"}, r"env_id \(--env\) = 'NoSuchEnv-v0' .*TAE-Stress-v0.*highway"),
+        ({"env_id": "NoSuchEnv-v0"}, r"env_id \(--env\) = 'NoSuchEnv-v0' .*TAE-Stress-v1.*highway"),
         ({"env_id": "CartPole-v1"}, r"env_id"),
         ({"env_id": "highway-fast-v0", "behavior": "sweep"}, r"behavior .*TAE-Stress only"),
         ({"behavior": "bold"}, r"behavior .*'sample', 'encode', 'sweep', 'fixed'"),
@@ -178,7 +178,7 @@ def test_resume_refuses_a_foreign_directory(tmp_path: Path) -> None:
         ({"timesteps": 0}, r"timesteps .*>= 1"),
         ({"n_envs": 1.5}, r"n_envs"),
         ({"config": [1, 2]}, r"config .*dict"),
-        ({"config": {"no_such_key": 1}}, r"not a valid TAE-Stress-v0 config: unknown config keys \['no_such_key'\]"),
+        ({"config": {"no_such_key": 1}}, r"not a valid TAE-Stress-v1 config: unknown config keys \['no_such_key'\]"),
         ({"config": {"vehicles_count": 5}}, r"vehicles_count"),
         ({"behavior": "encode", "curriculum": True}, r"curriculum .*'encode'"),
         ({"env_id": "highway-fast-v0", "curriculum": True}, r"curriculum .*TAE-Stress only"),
