@@ -136,6 +136,24 @@ def speed_stability(eps: list[dict], warm_up_s: int = 10) -> dict:
     }
 
 
+def ngsim_comparison(path: str, bins_s: np.ndarray, counts: np.ndarray) -> dict:
+    """KL(realized || NGSIM) of the realized steady-following headways' histogram (``counts`` on ``bins_s``, s)
+    against the NGSIM tidy set's ``time_headway`` column at ``path`` on the same bins (its headways within them;
+    :func:`generators.maneuvers.headway_kl`'s smoothing)."""
+    from generators.headway_fit import read_headway_column
+    from generators.maneuvers import KL_EPS
+
+    ref = read_headway_column(path)
+    ref = ref[(ref >= bins_s[0]) & (ref < bins_s[-1])]
+    q = np.histogram(ref, bins=bins_s)[0] / max(len(ref), 1) + KL_EPS
+    p = counts / max(counts.sum(), 1) + KL_EPS
+    p, q = p / p.sum(), q / q.sum()
+    return {
+        "ngsim": {"path": path, "headways_in_bins": int(len(ref)), "median_s": float(np.median(ref))},
+        "kl_realized_vs_ngsim": float(np.sum(p * np.log(p / q))),
+    }
+
+
 def realism(args: argparse.Namespace) -> dict:
     from tae_env.tae_policy import load_model
 
@@ -192,6 +210,7 @@ def realism(args: argparse.Namespace) -> dict:
             "kl_realized_vs_prior": kl,
             "realized_median_s": float(bins[np.searchsorted(np.cumsum(realized), 0.5)]),
             "prior_lognormal": {"mu": model.cfg.agg_mu, "sigma": model.cfg.agg_sigma},
+            **(ngsim_comparison(args.ngsim, bins, counts) if args.ngsim else {}),
         },
         "acceptance": {
             "tae_control_share>=0.99": share >= 0.99,
@@ -299,6 +318,8 @@ def main(argv: list[str] | None = None) -> int:
             "--env-config",
             help='JSON dict of env config changes for every episode, e.g. \'{"lane_change_model": "decision"}\'',
         )
+        if name == "realism":
+            p.add_argument("--ngsim", help="NGSIM tidy set (df.csv.gz): also the headway KL against its histogram")
         if name == "sweep":
             p.add_argument("--offsets", type=float, nargs="+", default=list(OFFSETS))
             p.add_argument(
