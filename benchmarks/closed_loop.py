@@ -36,7 +36,7 @@ from agents.statistics import wilson_interval
 from benchmarks.report import header, publish
 from generators.labels import INTENTIONS
 from tae_env.config import env_checkpoint_identity, env_version, json_dict_arg
-from tae_env.metrics import SLOW_SPEED_MPS
+from tae_env.metrics import HEADWAY_WARM_UP_S, SLOW_SPEED_MPS
 
 OFFSETS = (-3.0, -2.0, -1.0, 0.0, 0.5, 1.0, 1.5)
 SUMMARY_KEYS = (
@@ -74,6 +74,7 @@ def run_episode(task: tuple[str, dict, int, dict]) -> dict:
     out["seed"] = seed
     out["headway_counts"] = m["time_headway_hist"]["counts"]
     out["headway_bins_s"] = m["time_headway_hist"]["bins_s"]
+    out["headway_counts_after_warm_up"] = m["time_headway_hist_after_warm_up"]["counts"]
     out["tae_steps"] = env.metrics.tae_steps
     out["tae_designated_steps"] = env.metrics.tae_designated_steps
     out["simulation_hz"] = env.config["simulation_frequency"]
@@ -81,6 +82,7 @@ def run_episode(task: tuple[str, dict, int, dict]) -> dict:
     out["headway_sum"] = env.metrics.headway_sum
     tae = [b for b in env.behaviors if b["controller"] == "tae"]
     out["commanded_headway_s"] = float(np.mean([b["headway_s"] for b in tae])) if tae else float("nan")
+    out["commanded_headways_s"] = [b["headway_s"] for b in tae]
     out["commanded_lane_changes"] = sum(b["intention"] in ("left", "right") for b in tae)
     return out
 
@@ -113,6 +115,26 @@ def lane_change_rates(eps: list[dict]) -> dict:
         "done_per_vehicle_minute": done / minutes if minutes else None,
         "decision_started_per_vehicle_km": started / km if km else None,
         "decision_started_per_vehicle_minute": started / minutes if minutes else None,
+    }
+
+
+def warm_headway_medians(eps: list[dict]) -> dict:
+    """The median commanded time headway of the TAE vehicles of episodes ``eps`` and the median realized
+    steady-following one after the warm-up (``HEADWAY_WARM_UP_S``; from the pooled histogram, to its 0.1 s bins),
+    and their ratio."""
+    counts = np.sum([e["headway_counts_after_warm_up"] for e in eps], axis=0).astype(float)
+    bins = np.asarray(eps[0]["headway_bins_s"])
+    commanded = float(np.median([h for e in eps for h in e["commanded_headways_s"]]))
+    if counts.sum() == 0:
+        return {"commanded_median_headway_s": commanded, "realized_median_headway_after_warm_up_s": None}
+    k = int(np.searchsorted(np.cumsum(counts) / counts.sum(), 0.5))
+    realized = float(0.5 * (bins[k] + bins[k + 1]))
+    return {
+        "commanded_median_headway_s": commanded,
+        "realized_median_headway_after_warm_up_s": realized,
+        "realized_over_commanded_median": realized / commanded,
+        "headway_samples_after_warm_up": int(counts.sum()),
+        "warm_up_s": HEADWAY_WARM_UP_S,
     }
 
 
@@ -258,6 +280,7 @@ def sweep(args: argparse.Namespace) -> dict:
                 "commanded_mean_headway_s": float(np.nanmean([e["commanded_headway_s"] for e in group])),
                 "commanded_lane_changes_per_episode": float(np.mean([e["commanded_lane_changes"] for e in group])),
                 "headway_samples": samples,
+                **warm_headway_medians(group),
                 "risky_rate": risky / n,
                 "risky_rate_ci95": wilson_interval(risky, n),
                 "collision_rate": col / n,

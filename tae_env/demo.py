@@ -33,7 +33,7 @@ IDM_EGO_CLASS = "highway_env.vehicle.behavior.IDMVehicle"
 #: DiscreteMetaAction index of IDLE (keep lane and speed).
 IDLE_ACTION = 1
 #: ``episode_metrics`` entries left out of the metrics table (long lists; the behaviors get their own summary).
-SKIPPED_METRICS = ("behaviors", "time_headway_hist")
+SKIPPED_METRICS = ("behaviors", "time_headway_hist", "time_headway_hist_after_warm_up", "tae_mean_speed_by_second")
 #: Units appended to metric names in the table.
 METRIC_UNITS = {
     "collision_time_s": "s",

@@ -47,6 +47,9 @@ LATERAL_MOTION_MPS = 0.3
 #: m/s: TAE vehicle-frames below this speed count in ``tae_slow_share`` (jams of unstable car following).
 SLOW_SPEED_MPS = 15.0
 HEADWAY_BINS_S = np.linspace(0.0, 6.0, 61)
+#: s after reset from which realized headways also count in ``time_headway_hist_after_warm_up`` (spawned traffic
+#: settles into its commanded spacing first).
+HEADWAY_WARM_UP_S = 10.0
 
 
 def classify_collision(
@@ -106,6 +109,7 @@ class EpisodeMetrics:
         self.decision_lane_changes = 0
         self.decision_aborts = 0
         self.headway_counts = np.zeros(len(HEADWAY_BINS_S) - 1, dtype=np.int64)
+        self.headway_counts_after_warm_up = np.zeros(len(HEADWAY_BINS_S) - 1, dtype=np.int64)
         self.headway_sum = 0.0
         self.headway_n = 0
         self.frames = 0
@@ -131,13 +135,17 @@ class EpisodeMetrics:
         self.tae_speed_by_second[second][0] += float(speeds.sum())
         self.tae_speed_by_second[second][1] += len(speeds)
 
-    def add_headways(self, headways: np.ndarray) -> None:
-        """Record steady-following time headways (s) of TAE vehicles at one 10 Hz sample."""
+    def add_headways(self, headways: np.ndarray, time_s: float = 0.0) -> None:
+        """Record steady-following time headways (s) of TAE vehicles at one 10 Hz sample taken ``time_s`` seconds
+        after reset (samples from ``HEADWAY_WARM_UP_S`` on also count in the after-warm-up histogram)."""
         if len(headways):
             width = HEADWAY_BINS_S[1] - HEADWAY_BINS_S[0]
             idx = np.floor((headways - HEADWAY_BINS_S[0]) / width).astype(np.int64)
             idx = idx[(idx >= 0) & (idx < len(self.headway_counts))]
-            self.headway_counts += np.bincount(idx, minlength=len(self.headway_counts))
+            binned = np.bincount(idx, minlength=len(self.headway_counts))
+            self.headway_counts += binned
+            if time_s >= HEADWAY_WARM_UP_S - 1e-9:
+                self.headway_counts_after_warm_up += binned
             self.headway_sum += float(headways.sum())
             self.headway_n += len(headways)
 
@@ -174,6 +182,10 @@ class EpisodeMetrics:
             "mean_time_headway": self.headway_sum / self.headway_n if self.headway_n else float("nan"),
             "time_headway_samples": self.headway_n,
             "time_headway_hist": {"bins_s": HEADWAY_BINS_S.tolist(), "counts": self.headway_counts.tolist()},
+            "time_headway_hist_after_warm_up": {
+                "warm_up_s": HEADWAY_WARM_UP_S,
+                "counts": self.headway_counts_after_warm_up.tolist(),
+            },
             "ego_distance_m": self.ego_distance_m,
             "ego_mean_speed_mps": self.ego_speed_sum / max(self.frames, 1),
             "frames": self.frames,
@@ -225,7 +237,7 @@ def sample_headways(scene: Scene) -> None:
         & (np.abs(s.accel[rows]) <= 1.5)
         & (np.abs(lateral_speed(scene, rows)) < 0.3)
     )
-    scene.metrics.add_headways(hw[steady])
+    scene.metrics.add_headways(hw[steady], scene.time_s)
 
 
 def record_collisions(scene: Scene, ego_crashed: bool, kin: FrameKinematics | None = None) -> bool:
