@@ -135,7 +135,8 @@ def csv_text(rows: list[dict]) -> str:
 
 
 def plot(rows: list[dict], path: Path, title: str) -> None:
-    """Dose-response PNG: risky and collision rate (Wilson 95% bands) against the offset; the switch as markers."""
+    """Dose-response PNG: risky, collision and conflict rate (Wilson 95% bands; conflicts per
+    :mod:`tae_env.surrogate_safety`) against the offset; the switch as markers."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -146,7 +147,11 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
     switch = [r for r in rows if r["intention"] is not None]
     x = np.asarray([r["offset"] for r in sweep])
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
-    for k, colour, label in (("risky", "tab:orange", "risky (< 0.5 m)"), ("collision", "tab:red", "collision")):
+    kinds = [("risky", "tab:orange", "risky (< 0.5 m)"), ("collision", "tab:red", "collision")]
+    if all("conflict_rate" in r for r in rows):
+        kinds.append(("conflict", "tab:blue", "conflict (TTC < 1.5 s, DRAC > 3.4, headway < 0.5 s)"))
+    shift = {"risky": 0.08, "collision": -0.08, "conflict": 0.0}
+    for k, colour, label in kinds:
         y = np.asarray([r[f"{k}_rate"] for r in sweep])
         lo = np.asarray([r[f"{k}_rate_ci95"][0] for r in sweep])
         hi = np.asarray([r[f"{k}_rate_ci95"][1] for r in sweep])
@@ -155,7 +160,7 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
         for j, r in enumerate(switch):
             lo_s, hi_s = r[f"{k}_rate_ci95"]
             ax.errorbar(
-                [r["offset"] + 0.08 * (1 if k == "risky" else -1)],
+                [r["offset"] + shift[k]],
                 [r[f"{k}_rate"]],
                 yerr=[[r[f"{k}_rate"] - lo_s], [hi_s - r[f"{k}_rate"]]],
                 fmt="*",
