@@ -172,6 +172,53 @@ def test_closed_loop_benchmark_drives_traffic_with_the_given_checkpoint(tmp_path
     assert rates["tae_vehicle_km"] > 0 and rates["done_per_vehicle_km"] >= 0
 
 
+def test_closed_loop_summaries_of_speed_headway_and_ngsim(tmp_path):
+    """The stability, warm-up headway and NGSIM summaries of ``benchmarks.closed_loop`` on hand-made episodes."""
+    import numpy as np
+
+    from benchmarks import closed_loop
+
+    bins = np.linspace(0.0, 6.0, 61)
+    counts = np.zeros(60, dtype=int)
+    counts[[14, 15]] = [30, 10]  # realized headways in [1.4, 1.5) and [1.5, 1.6) s
+    speeds = [[20.0] * 11 + [19.0] * 29, [22.0] * 11 + [21.0] * 29]  # 40 s, mean per second
+    eps = [
+        {
+            "tae_designated_steps": 1000,
+            "tae_slow_share": share,
+            "tae_mean_speed_by_second": sp,
+            "headway_counts_after_warm_up": counts.tolist(),
+            "headway_bins_s": bins.tolist(),
+            "commanded_headways_s": [1.4, 1.5, 1.6],
+        }
+        for share, sp in zip((0.01, 0.03), speeds, strict=True)
+    ]
+    stab = closed_loop.speed_stability(eps)
+    assert stab["slow_vehicle_step_share"] == pytest.approx(0.02)
+    assert stab["mean_speed_at_warm_up_mps"] == pytest.approx(21.0) and stab["end_s"] == 40
+    assert stab["end_over_warm_up"] == pytest.approx(20.0 / 21.0)
+    hw = closed_loop.warm_headway_medians(eps)
+    assert hw["commanded_median_headway_s"] == pytest.approx(1.5)
+    assert hw["realized_median_headway_after_warm_up_s"] == pytest.approx(1.45)  # the bin holding the median
+    assert hw["realized_over_commanded_median"] == pytest.approx(1.45 / 1.5)
+    ngsim = tmp_path / "df.csv"
+    ngsim.write_text("time_headway\n" + "\n".join(["1.45"] * 30 + ["1.55"] * 10 + ["9.0"]) + "\n")
+    same = closed_loop.ngsim_comparison(str(ngsim), bins, counts.astype(float))
+    assert same["kl_realized_vs_ngsim"] == pytest.approx(0.0, abs=1e-9) and same["ngsim"]["headways_in_bins"] == 40
+    shifted = np.roll(counts, 10).astype(float)
+    assert closed_loop.ngsim_comparison(str(ngsim), bins, shifted)["kl_realized_vs_ngsim"] > 1.0
+
+
+def test_results_written_by_benchmarks_carry_their_provenance():
+    from benchmarks.report import header, provenance
+
+    result = {**header("closed_loop", ["realism"]), "checkpoint": {"path": "x", "sha256": "ab"}}
+    block = provenance(result)
+    assert block["command"] == "python -m benchmarks.closed_loop realism" and block["checkpoint_sha256"] == "ab"
+    assert block["package_version"] and block["date"] and set(block["basis"]) == set(block) - {"basis"}
+    assert provenance({"command": "c"}) is None
+
+
 def test_closed_loop_benchmark_names_a_missing_checkpoint(tmp_path, capsys):
     from benchmarks import closed_loop
 
