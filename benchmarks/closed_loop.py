@@ -161,18 +161,15 @@ def speed_stability(eps: list[dict], warm_up_s: int = 10) -> dict:
 def ngsim_comparison(path: str, bins_s: np.ndarray, counts: np.ndarray) -> dict:
     """KL(realized || NGSIM) of the realized steady-following headways' histogram (``counts`` on ``bins_s``, s)
     against the NGSIM tidy set's ``time_headway`` column at ``path`` on the same bins (its headways within them;
-    :func:`generators.maneuvers.headway_kl`'s smoothing)."""
+    :func:`generators.maneuvers.histogram_kl`)."""
     from generators.headway_fit import read_headway_column
-    from generators.maneuvers import KL_EPS
+    from generators.maneuvers import headway_histogram, histogram_kl
 
     ref = read_headway_column(path)
     ref = ref[(ref >= bins_s[0]) & (ref < bins_s[-1])]
-    q = np.histogram(ref, bins=bins_s)[0] / max(len(ref), 1) + KL_EPS
-    p = counts / max(counts.sum(), 1) + KL_EPS
-    p, q = p / p.sum(), q / q.sum()
     return {
         "ngsim": {"path": path, "headways_in_bins": int(len(ref)), "median_s": float(np.median(ref))},
-        "kl_realized_vs_ngsim": float(np.sum(p * np.log(p / q))),
+        "kl_realized_vs_ngsim": histogram_kl(counts / max(counts.sum(), 1), headway_histogram(ref, bins_s)),
     }
 
 

@@ -241,7 +241,13 @@ def headway_kl(realized_s: np.ndarray, edges: np.ndarray, reference_p: np.ndarra
         edges: [B + 1] bin edges (:func:`headway_edges` of the reference sample, or :func:`lognormal_histogram`).
         reference_p: [B] reference bin probabilities.
     """
-    p = headway_histogram(realized_s, edges) + eps
-    q = np.asarray(reference_p, dtype=np.float64) + eps
+    return histogram_kl(headway_histogram(realized_s, edges), reference_p, eps)
+
+
+def histogram_kl(p: np.ndarray, q: np.ndarray, eps: float = KL_EPS) -> float:
+    """KL(p || q) of two histograms' bin probabilities [B] on the same bins, with ``eps`` added to every bin
+    probability before both are renormalized."""
+    p = np.asarray(p, dtype=np.float64) + eps
+    q = np.asarray(q, dtype=np.float64) + eps
     p, q = p / p.sum(), q / q.sum()
     return float(np.sum(p * np.log(p / q)))

@@ -56,15 +56,15 @@ def replan(scene: Scene, rng: np.random.Generator) -> None:
     plan = out["plan"]
     finite = out["finite"]
     d.change_probs[rows] = out["window_intention_probs"]
-    tae_y = plan[:, :, 1].copy()
+    followed = max(1, round(scene.config["replan_interval"] / traffic.PLAN_DT_S))
+    tae_y = plan[:, :followed, 1].copy()  # what the lane shaping below may change
     keep = finite & (model_intention == 0)
     if keep.any():
         plan[keep, :, 1] = lane_anchored_lateral(scene, rows[keep], plan[keep, :, 0])
     change = finite & (model_intention > 0)
     if change.any():
         plan[change, :, 1] = lane_change_lateral(scene, rows[change], plan[change, :, 1])
-    followed = max(1, round(scene.config["replan_interval"] / traffic.PLAN_DT_S))
-    moved = finite & (np.abs(plan[:, :followed, 1] - tae_y[:, :followed]).max(axis=1) > LATERAL_OVERRIDE_M)
+    moved = finite & (np.abs(plan[:, :followed, 1] - tae_y).max(axis=1) > LATERAL_OVERRIDE_M)
     bits = np.where(keep & moved, override_bit("lane_centring"), 0)
     bits |= np.where(change & moved, override_bit("lane_change_shaping"), 0)
     if scene.config["lane_change_model"] == "gap_rule":
