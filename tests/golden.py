@@ -8,7 +8,10 @@ intended change of behavior, regenerate them on purpose and say why in the commi
     python -m tests.golden --write            # every case
     python -m tests.golden --write --only env # the cases whose name starts with "env"
 
-Floats are hashed exactly (``float.hex``), arrays by dtype, shape and bytes.
+Floats are hashed exactly (``float.hex``), arrays by dtype, shape and bytes. Exact float digests hold only on the
+platform they were written on (another CPU instruction set or numeric package version moves the last bits of
+float32 inference), so ``tests/golden/platform.json`` records it (:func:`platform_fingerprint`) and the float cases
+are skipped, saying so, elsewhere: on a new machine, write every case on the commit before a change, then compare.
 """
 
 from __future__ import annotations
@@ -27,6 +30,13 @@ from typing import Any
 import numpy as np
 
 GOLDEN_PATH = Path(__file__).parent / "golden" / "golden.json"
+PLATFORM_PATH = GOLDEN_PATH.with_name("platform.json")
+#: Packages whose version can move the last bits of a float case.
+NUMERIC_PACKAGES = ("numpy", "scipy", "torch", "numba", "llvmlite", "highway-env", "gymnasium")
+#: CPU features that change which kernels numba, torch and numpy run.
+CPU_FLAGS = ("avx2", "avx512f", "fma")
+#: Cases without floats: they hold on every platform.
+PLATFORM_FREE_CASES = ("help",)
 ENV_STEPS = 200
 #: Behavior programs cycled through the episodes of an env case (one per reset).
 ENV_BEHAVIORS = (
@@ -221,6 +231,47 @@ def load() -> dict[str, Any]:
     return json.loads(GOLDEN_PATH.read_text()) if GOLDEN_PATH.is_file() else {}
 
 
+def platform_fingerprint() -> dict[str, Any]:
+    """The platform the float cases depend on: machine, CPU model and features, Python and numeric packages."""
+    import platform
+    from importlib.metadata import PackageNotFoundError, version
+
+    model, flags = "", set()
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.is_file():
+        for line in cpuinfo.read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and not model:
+                model = value.strip()
+            elif key.strip() == "flags" and not flags:
+                flags = set(value.split())
+    versions = {}
+    for name in NUMERIC_PACKAGES:
+        try:
+            versions[name] = version(name)
+        except PackageNotFoundError:
+            versions[name] = None
+    return {
+        "machine": platform.machine(),
+        "cpu": model or platform.processor(),
+        "cpu_flags": [f for f in CPU_FLAGS if f in flags],
+        "python": ".".join(platform.python_version_tuple()[:2]),
+        "packages": versions,
+    }
+
+
+def stored_platform() -> dict[str, Any] | None:
+    return json.loads(PLATFORM_PATH.read_text()) if PLATFORM_PATH.is_file() else None
+
+
+def platform_difference(stored: dict[str, Any] | None, current: dict[str, Any]) -> str | None:
+    """What differs between the platform the goldens were written on and this one (None: the same)."""
+    if stored is None:
+        return "no platform is recorded beside the goldens"
+    keys = sorted(k for k in set(stored) | set(current) if stored.get(k) != current.get(k))
+    return None if not keys else "; ".join(f"{k}: {stored.get(k)} there, {current.get(k)} here" for k in keys)
+
+
 def first_difference(expected: Any, actual: Any, path: str = "") -> str | None:
     """Where two case results first differ (a readable path), or None."""
     if isinstance(expected, dict) and isinstance(actual, dict):
@@ -248,6 +299,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", default="", help="only the cases whose name starts with this")
     args = parser.parse_args(argv)
     stored = load()
+    moved = platform_difference(stored_platform(), platform_fingerprint())
+    if args.write and args.only and moved:
+        parser.error(f"the goldens were written on another platform ({moved}); write every case here (no --only)")
     for name, fn in cases().items():
         if not name.startswith(args.only):
             continue
@@ -260,6 +314,9 @@ def main(argv: list[str] | None = None) -> int:
         tmp = GOLDEN_PATH.with_suffix(".tmp")
         tmp.write_text(json.dumps(stored, indent=1, sort_keys=True) + "\n")
         tmp.replace(GOLDEN_PATH)
+        tmp = PLATFORM_PATH.with_suffix(".tmp")
+        tmp.write_text(json.dumps(platform_fingerprint(), indent=1, sort_keys=True) + "\n")
+        tmp.replace(PLATFORM_PATH)
     return 0
 
 

@@ -12,6 +12,7 @@ from tests import golden
 
 STORED = golden.load()
 CASES = golden.cases()
+PLATFORM_MOVED = golden.platform_difference(golden.stored_platform(), golden.platform_fingerprint())
 
 
 def test_every_case_is_stored():
@@ -20,8 +21,21 @@ def test_every_case_is_stored():
 
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_case_matches_the_stored_value(name):
+    if PLATFORM_MOVED and name not in golden.PLATFORM_FREE_CASES:
+        pytest.skip(
+            f"exact float digests hold only on the platform they were written on ({PLATFORM_MOVED}); on this machine "
+            "write them on the commit before a change (`python -m tests.golden --write`), then compare after it"
+        )
     if name not in STORED:
         pytest.fail(f"golden case {name!r} is not stored; run `python -m tests.golden --write --only '{name}'`")
     actual = json.loads(json.dumps(CASES[name]()))
     diff = golden.first_difference(STORED[name], actual)
     assert diff is None, f"golden case {name!r} changed at {diff}"
+
+
+def test_platform_difference_names_what_moved():
+    here = golden.platform_fingerprint()
+    assert golden.platform_difference(here, here) is None
+    assert "no platform" in golden.platform_difference(None, here)
+    there = {**here, "cpu_flags": ["avx2"] if here["cpu_flags"] != ["avx2"] else []}
+    assert golden.platform_difference(there, here).startswith("cpu_flags: ")
