@@ -13,10 +13,11 @@ import numpy as np
 from tae_env.config import INTENTIONS
 from tae_env.lane_changes import start_lane_changes
 from tae_env.scene import Scene
+from tae_env.spawning import respace_to_commanded
 from tae_env.traffic import TAE
 
 
-def assign_behaviors(scene: Scene, spec: Mapping[str, Any], spawn_u: np.ndarray) -> None:
+def assign_behaviors(scene: Scene, spec: Mapping[str, Any], spawn_u: np.ndarray, spawn_chain: np.ndarray) -> None:
     """Set each TAE vehicle's aggressiveness score, desired speed and intention mode for the episode.
 
     Intention state per row (``scene.drivers``): ``intention`` -1 = free (the lane-change process decides, see
@@ -24,7 +25,9 @@ def assign_behaviors(scene: Scene, spec: Mapping[str, Any], spawn_u: np.ndarray)
     drawn; ``baseline`` is what a row returns to after a lane change (-1 free, or 0 for an explicit keep).
 
     Args:
-        spec: the episode's validated behavior spec; spawn_u: [N moving rows] the scores drawn at spawn.
+        spec: the episode's validated behavior spec; spawn_u: [N moving rows] the scores drawn at spawn;
+        spawn_chain: [N moving rows] their lane chains (with ``spawn_spacing="commanded"`` the queues are respaced to
+        the commanded headways, :func:`tae_env.spawning.respace_to_commanded`).
     """
     s = scene.traffic
     d = scene.drivers
@@ -75,6 +78,8 @@ def assign_behaviors(scene: Scene, spec: Mapping[str, Any], spawn_u: np.ndarray)
         with scene.policy.session():
             commanded = scene.policy.decode(ctx, d.u_fixed[tae_rows], np.zeros(len(tae_rows), dtype=np.int64))
         d.v_desired[tae_rows] = commanded["v_desired"]
+    if scene.config["spawn_spacing"] == "commanded":
+        respace_to_commanded(scene, spawn_chain)
     start_lane_changes(scene, tae_rows[d.intention[tae_rows] > 0], count_infeasible=True)
     d.initial_intention[:] = d.intention
 

@@ -29,6 +29,11 @@ LANE_CHANGE_MODELS = ("gap_rule", "decision")
 #: The score each TAE driver's desired speed (kept for the episode) is decoded with at reset: the one TAE encodes
 #: from its history, or the one its behavior program commands (a swept driver cruises as its offset score does).
 DESIRED_SPEED_SCORES = ("encoded", "commanded")
+#: Where the background vehicles start in their lane queues: front-to-front gaps at the time headway of the score
+#: each drew at spawn ("prior"), or at the one its behavior program then commands ("commanded": a swept driver starts
+#: at its offset headway, so the traffic needs no warm-up to open or close its gaps; see
+#: :func:`tae_env.spawning.respace_to_commanded`).
+SPAWN_SPACINGS = ("prior", "commanded")
 #: Observation features the fast Kinematics builder supports.
 KINEMATIC_FEATURES = ("presence", "x", "y", "vx", "vy", "heading", "cos_h", "sin_h")
 
@@ -57,7 +62,7 @@ DEFAULT_BEHAVIOR: dict[str, Any] = {
 #: :data:`generators.model_store.BUNDLED_CHECKPOINTS`).
 ENV_VERSIONS: dict[str, dict[str, Any]] = {
     "v0": {},
-    "v1": {"lane_change_model": "decision", "desired_speed_score": "commanded"},
+    "v1": {"lane_change_model": "decision", "desired_speed_score": "commanded", "spawn_spacing": "commanded"},
 }
 
 
@@ -119,6 +124,7 @@ def default_config(scenario: str, version: str = "v0") -> dict[str, Any]:
         "gap_acceptance": dict(DEFAULT_GAP_ACCEPTANCE),  # lane-change gaps: max(min_gap_m, fraction*tau*v)
         "lane_change_model": "gap_rule",  # who decides free TAE drivers' lane changes, see LANE_CHANGE_MODELS
         "desired_speed_score": "encoded",  # the score desired speeds are decoded with, see DESIRED_SPEED_SCORES
+        "spawn_spacing": "prior",  # the headways vehicles start at, see SPAWN_SPACINGS
         "reaction_time_s": 0.0,  # s a TAE driver takes from a danger to emergency braking (0 = at once)
         "show_plans": False,  # draw the TAE plans in rgb_array frames
         "torch_threads": 1,  # torch/BLAS threads inside TAE inference only, restored after; None = process setting
@@ -312,6 +318,8 @@ def validate_config(config: Mapping[str, Any] | None, scenario: str, version: st
         raise _fail("lane_change_model", cfg["lane_change_model"], f"one of {list(LANE_CHANGE_MODELS)}")
     if cfg["desired_speed_score"] not in DESIRED_SPEED_SCORES:
         raise _fail("desired_speed_score", cfg["desired_speed_score"], f"one of {list(DESIRED_SPEED_SCORES)}")
+    if cfg["spawn_spacing"] not in SPAWN_SPACINGS:
+        raise _fail("spawn_spacing", cfg["spawn_spacing"], f"one of {list(SPAWN_SPACINGS)}")
     threads = cfg["torch_threads"]
     if threads is not None:
         _number("torch_threads", threads, 1, 256, integer=True)

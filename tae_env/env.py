@@ -242,7 +242,12 @@ class _TAEStress:
         self.road.vehicles = [ego, *self.bg_objects]
         self.road.state = s
         self.bg_rows = np.arange(1, n_moving)
-        behavior_programs.assign_behaviors(scene, spec, draws.spawn_u)
+        behavior_programs.assign_behaviors(scene, spec, draws.spawn_u, draws.spawn_chain)
+        if cfg["spawn_spacing"] == "commanded":  # the queues were respaced: the ego goes where its row went
+            ego.position = np.array([s.x[0], s.y[0]])
+            ego.heading = float(s.heading[0])
+            ego.lane_index = self.road.network.get_closest_lane_index(ego.position, ego.heading)
+            ego.lane = self.road.network.get_lane(ego.lane_index)
         self.behaviors = behavior_programs.behavior_table(scene, self.bg_rows)
         rendering.colour_background(self.bg_objects, self.bg_rows, s, scene.drivers.u_fixed)
         replan(scene, self.np_random)
@@ -424,7 +429,8 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
 
     ## Starting State
     Vehicles are queued in random lanes with speeds U(23, 25) m/s and front-to-front gaps of time headways drawn from
-    TAE's log-normal prior (divided by ``vehicles_density``); the ego starts at ``ego_spawn_fraction`` of its lane's
+    TAE's log-normal prior (divided by ``vehicles_density``; with ``spawn_spacing="commanded"`` each TAE vehicle's gap is
+    then set to the headway its behavior program commands, e.g. a swept driver's offset headway); the ego starts at ``ego_spawn_fraction`` of its lane's
     queue at 25 m/s. Histories start as constant-velocity extrapolations.
 
     ## Episode End
@@ -452,7 +458,9 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
     lanes' gaps, and the driver re-checks its gaps against critical gaps drawn at the start until the lane line; needs a
     checkpoint trained with ``--lane-change-decision``), desired_speed_score (``"encoded"``: each driver's desired
     speed, kept for the episode, is decoded at reset with the score TAE encodes; ``"commanded"``: with the score its
-    behavior program sets, so a swept driver also cruises as its offset score does), reaction_time_s (0 s: a TAE driver
+    behavior program sets, so a swept driver also cruises as its offset score does), spawn_spacing (``"prior"``:
+    vehicles start at the headways of their spawn draws; ``"commanded"``: at those their behavior programs command,
+    :func:`tae_env.spawning.respace_to_commanded`), reaction_time_s (0 s: a TAE driver
     who needs emergency braking brakes that many seconds after the danger began; the danger ends when the braking needed
     falls under half the 3 m/s^2 level), show_plans, torch_threads (torch and BLAS threads of TAE's inference, 1: set
     for each inference call and restored after, so the process's settings stay as they were; None runs it with them),
@@ -533,7 +541,8 @@ class TAEStressEnvV1(TAEStressEnv):
       tail, its rollout sampled on constant-acceleration substeps, with a score-conditioned lane-change decision);
       defaults ``lane_change_model="decision"`` (TAE decides each free driver's lane changes, their timing and the
       gaps it accepts; the env's gap formula is unused) and ``desired_speed_score="commanded"`` (a driver's desired
-      speed is decoded at the score its behavior program sets). Every other key is as in v0, which stays frozen
+      speed is decoded at the score its behavior program sets) and ``spawn_spacing="commanded"`` (a driver starts at
+      the headway its program commands, so swept traffic needs no warm-up). Every other key is as in v0, which stays frozen
       with its own checkpoint.
     """
 

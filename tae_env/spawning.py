@@ -30,6 +30,7 @@ class SpawnDraws:
         proposal_tilted: ids into ``spawn_draws`` drawn from the importance-sampling proposal.
         log_likelihood_ratio: ln p/q of the episode's draws (0 without a proposal).
         spawned_count: background vehicles that fit on the road.
+        spawn_chain: [rows spawned] the lane chain (index into ``LaneTable.chains()``) each row is queued in.
     """
 
     spawn_u: np.ndarray
@@ -37,6 +38,7 @@ class SpawnDraws:
     proposal_tilted: np.ndarray
     log_likelihood_ratio: float
     spawned_count: int
+    spawn_chain: np.ndarray
 
 
 def queue_members(chain_of: np.ndarray, ego_chain: int, c: int, ego_spawn_fraction: float) -> list[int]:
@@ -179,8 +181,51 @@ def spawn_scene(
         proposal_tilted=proposal_tilted,
         log_likelihood_ratio=log_likelihood_ratio,
         spawned_count=len(rows) - 1,
+        spawn_chain=chain_all[rows],
     )
     return scene, draws
+
+
+def respace_to_commanded(scene: Scene, spawn_chain: np.ndarray) -> None:
+    """Move every spawned vehicle along its lane chain so that each TAE vehicle starts at the front-to-front gap of
+    its commanded time headway (``scene.drivers.u_fixed``, after the behavior program): ``max(tau v, 12 m) /
+    vehicles_density``, as :func:`spawn_scene` spaces the prior's draws. The back of each queue stays where it was,
+    the queue's order, lanes and speeds are kept, and the gaps behind the ego and IDM vehicles are unchanged. A queue
+    that would run past its chain's end less 80 m has its gaps shrunk by a common factor. The history is backfilled
+    anew at constant velocity, and the next replan encodes the new layout.
+
+    Args:
+        scene: a scene just spawned and with behaviors assigned (before the first replan).
+        spawn_chain: [moving rows] each row's chain (:attr:`SpawnDraws.spawn_chain`).
+    """
+    s, lt = scene.traffic, scene.lanes
+    mu, sigma = scene.tae_prior
+    density = scene.config["vehicles_density"]
+    n_moving = len(spawn_chain)
+    chains = lt.chains()
+    for c, chain in enumerate(chains):
+        rows = np.flatnonzero(spawn_chain == c)
+        if len(rows) < 2:
+            continue
+        rows = rows[np.argsort(s.x[rows], kind="stable")]  # from the back
+        gaps = np.diff(s.x[rows])
+        tae = s.kind[rows[:-1]] == TAE
+        tau = np.exp(mu + sigma * scene.drivers.u_fixed[rows[:-1]])
+        gaps[tae] = np.maximum(tau[tae] * s.speed[rows[:-1]][tae], 12.0) / density
+        room = lt.x_end[chain[-1]] - 80.0 - s.x[rows[0]]
+        if gaps.sum() > room:
+            gaps *= max(room, 0.0) / gaps.sum()
+        s.x[rows[1:]] = s.x[rows[0]] + np.cumsum(gaps)
+        s.y[rows] = lt.chain_centre(chain, s.x[rows])
+    lane, off, on_road, centre, lane_heading = lt.locate(s.x, s.y)
+    moving = np.arange(n_moving)
+    s.heading[moving] = lane_heading[moving]
+    s.lane, s.lane_offset, s.on_road = lane, off, on_road
+    ctx = scene.lane_context
+    ctx.centre_y, ctx.heading = centre, lane_heading
+    ctx.lead, ctx.lead_gap = traffic.leaders(s, scene.kinds.leader_reach)
+    scene.history.backfill(s)
+    scene.tracking.reset_context = None
 
 
 def make_ego(action_type, road, s: TrafficState, ego_vehicle_type: str | None):

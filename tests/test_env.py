@@ -510,8 +510,39 @@ def test_v1_drives_with_its_own_checkpoint_and_the_latent_governed_defaults():
     from tae_env.tae_policy import load_model
 
     v1, v0 = make("TAE-Stress-v1"), make("TAE-Stress-v0")
-    assert (v1.config["lane_change_model"], v1.config["desired_speed_score"]) == ("decision", "commanded")
-    assert (v0.config["lane_change_model"], v0.config["desired_speed_score"]) == ("gap_rule", "encoded")
+    keys = ("lane_change_model", "desired_speed_score", "spawn_spacing")
+    assert tuple(v1.config[k] for k in keys) == ("decision", "commanded", "commanded")
+    assert tuple(v0.config[k] for k in keys) == ("gap_rule", "encoded", "prior")
     assert v1.model is load_model(default_checkpoint_path("v1"))[0]
     assert v0.model is load_model(default_checkpoint_path("v0"))[0] and v0.model is not v1.model
     assert v1.model.cfg.kinematic_sampling and v1.model_metadata["lane_change_decision"]
+
+
+@pytest.mark.parametrize("offset", [-2.0, 1.5])
+def test_commanded_spawn_spacing_starts_each_driver_at_its_commanded_headway(offset):
+    """With ``spawn_spacing`` "commanded" every TAE vehicle starts at the front-to-front gap of its swept headway to
+    the next vehicle of its lane queue (``max(tau v, 12 m)``); the queues keep their order, and the ego sits where
+    its row is. With "prior" the gaps are those of the spawn's own draws, whatever the offset."""
+    env = make("TAE-Stress-v1", vehicles_count=20)
+    env.reset(seed=5, options={"behavior": {"program": "sweep", "offset": offset}})
+    s, d = env.traffic, env.scene.drivers
+    mu, sigma = env.scene.tae_prior
+    checked = 0
+    for lane in np.unique(s.lane[env.bg_rows]):
+        rows = np.flatnonzero(s.active & (s.lane == lane) & (np.arange(s.n) < len(env.bg_rows) + 1))
+        rows = rows[np.argsort(s.x[rows])]
+        for back, front in zip(rows[:-1], rows[1:], strict=True):
+            if s.kind[back] == TAE:
+                want = max(np.exp(mu + sigma * d.u_fixed[back]) * s.speed[back], 12.0)
+                assert s.x[front] - s.x[back] == pytest.approx(want, rel=1e-9)
+                checked += 1
+    assert checked >= 10
+    ego = env.unwrapped.controlled_vehicles[0]
+    np.testing.assert_allclose(ego.position, [s.x[0], s.y[0]])
+    states, _ = env.history.ordered()
+    np.testing.assert_allclose(states[env.bg_rows, -1, 0], s.x[env.bg_rows])
+    prior = make("TAE-Stress-v1", vehicles_count=20, spawn_spacing="prior")
+    prior.reset(seed=5, options={"behavior": {"program": "sweep", "offset": offset}})
+    same = make("TAE-Stress-v1", vehicles_count=20, spawn_spacing="prior")
+    same.reset(seed=5, options={"behavior": {"program": "sweep", "offset": 0.0}})
+    np.testing.assert_array_equal(prior.traffic.x, same.traffic.x)
