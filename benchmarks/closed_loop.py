@@ -160,16 +160,31 @@ def speed_stability(eps: list[dict], warm_up_s: int = 10) -> dict:
 
 def ngsim_comparison(path: str, bins_s: np.ndarray, counts: np.ndarray) -> dict:
     """KL(realized || NGSIM) of the realized steady-following headways' histogram (``counts`` on ``bins_s``, s)
-    against the NGSIM tidy set's ``time_headway`` column at ``path`` on the same bins (its headways within them;
-    :func:`generators.maneuvers.histogram_kl`)."""
+    against the NGSIM tidy set's ``time_headway`` column at ``path`` (:func:`generators.maneuvers.histogram_kl`):
+    on the same bins (NGSIM's headways within them), and as the dataset's label KL bins them
+    (``generators.maneuvers.headway_edges``: NGSIM's 0.5-99.5 % range, values outside it in the end bins), here
+    on the bins of ``bins_s`` that cover that range. Also the share of each above NGSIM's 99.5 % quantile."""
     from generators.headway_fit import read_headway_column
-    from generators.maneuvers import headway_histogram, histogram_kl
+    from generators.maneuvers import headway_edges, headway_histogram, histogram_kl
 
-    ref = read_headway_column(path)
-    ref = ref[(ref >= bins_s[0]) & (ref < bins_s[-1])]
+    all_ref = read_headway_column(path)
+    ref = all_ref[(all_ref >= bins_s[0]) & (all_ref < bins_s[-1])]
+    realized = counts / max(counts.sum(), 1)
+    edges = headway_edges(all_ref)
+    lo = int(np.clip(np.searchsorted(bins_s, edges[0], side="right") - 1, 0, len(bins_s) - 2))
+    hi = int(np.clip(np.searchsorted(bins_s, edges[-1], side="left"), lo + 1, len(bins_s) - 1))
+    clipped = realized[lo:hi].copy()
+    clipped[0] += realized[:lo].sum()
+    clipped[-1] += realized[hi:].sum()
     return {
         "ngsim": {"path": path, "headways_in_bins": int(len(ref)), "median_s": float(np.median(ref))},
-        "kl_realized_vs_ngsim": histogram_kl(counts / max(counts.sum(), 1), headway_histogram(ref, bins_s)),
+        "kl_realized_vs_ngsim": histogram_kl(realized, headway_histogram(ref, bins_s)),
+        "kl_realized_vs_ngsim_label_range": histogram_kl(clipped, headway_histogram(all_ref, bins_s[lo : hi + 1])),
+        "label_range_s": [float(bins_s[lo]), float(bins_s[hi])],
+        "share_above_ngsim_q995": {
+            "realized": float(realized[hi:].sum()),
+            "ngsim": float(np.mean(all_ref >= bins_s[hi])),
+        },
     }
 
 

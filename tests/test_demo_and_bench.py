@@ -207,6 +207,18 @@ def test_closed_loop_summaries_of_speed_headway_and_ngsim(tmp_path):
     assert same["kl_realized_vs_ngsim"] == pytest.approx(0.0, abs=1e-9) and same["ngsim"]["headways_in_bins"] == 40
     shifted = np.roll(counts, 10).astype(float)
     assert closed_loop.ngsim_comparison(str(ngsim), bins, shifted)["kl_realized_vs_ngsim"] > 1.0
+    # the label binning: NGSIM's 0.5-99.5 % range, a realized tail beyond it counted in the end bin
+    wide = np.linspace(1.0, 3.0, 2001)
+    ngsim.write_text("time_headway\n" + "\n".join(f"{h:.4f}" for h in wide) + "\n")
+    fine = np.arange(0.0, 6.05, 0.1)
+    base = np.histogram(wide, fine)[0].astype(float)
+    tailed = base.copy()
+    tailed[50] = 0.05 * base.sum()  # 5 % of the samples at 5.0-5.1 s, where NGSIM has none
+    match = closed_loop.ngsim_comparison(str(ngsim), fine, base)
+    assert match["kl_realized_vs_ngsim_label_range"] < 0.01 and match["label_range_s"] == pytest.approx([1.0, 3.0])
+    tail = closed_loop.ngsim_comparison(str(ngsim), fine, tailed)
+    assert tail["share_above_ngsim_q995"]["realized"] == pytest.approx(0.05 / 1.05, rel=1e-2)
+    assert 0.0 < tail["kl_realized_vs_ngsim_label_range"] < tail["kl_realized_vs_ngsim"]
 
 
 def test_results_written_by_benchmarks_carry_their_provenance():
