@@ -429,9 +429,9 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
 
     ## Starting State
     Vehicles are queued in random lanes with speeds U(23, 25) m/s and front-to-front gaps of time headways drawn from
-    TAE's log-normal prior (divided by ``vehicles_density``; with ``spawn_spacing="commanded"`` each TAE vehicle's gap is
-    then set to the headway its behavior program commands, e.g. a swept driver's offset headway); the ego starts at ``ego_spawn_fraction`` of its lane's
-    queue at 25 m/s. Histories start as constant-velocity extrapolations.
+    TAE's log-normal prior (divided by ``vehicles_density``; with ``spawn_spacing="commanded"`` each TAE vehicle's gap
+    is then set to the headway its behavior program commands, e.g. a swept driver's offset headway); the ego starts at
+    ``ego_spawn_fraction`` of its lane's queue at 25 m/s. Histories start as constant-velocity extrapolations.
 
     ## Episode End
     Terminated when the ego crashes or, with ``offroad_terminal`` (default True), leaves the road. Truncated at
@@ -541,9 +541,9 @@ class TAEStressEnvV1(TAEStressEnv):
       tail, its rollout sampled on constant-acceleration substeps, with a score-conditioned lane-change decision);
       defaults ``lane_change_model="decision"`` (TAE decides each free driver's lane changes, their timing and the
       gaps it accepts; the env's gap formula is unused) and ``desired_speed_score="commanded"`` (a driver's desired
-      speed is decoded at the score its behavior program sets) and ``spawn_spacing="commanded"`` (a driver starts at
-      the headway its program commands, so swept traffic needs no warm-up). Every other key is as in v0, which stays frozen
-      with its own checkpoint.
+      speed is decoded at the score its behavior program sets) and ``spawn_spacing="commanded"`` (a driver starts
+      at the headway its program commands, so swept traffic needs no warm-up). Every other key is as in v0, which
+      stays frozen with its own checkpoint.
     """
 
     VERSION = "v1"
