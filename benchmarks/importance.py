@@ -10,11 +10,15 @@ Student-t interval of that mean (and a seeded bootstrap percentile interval besi
 
 Three runs on disjoint seeds: a long naive run (the reference), the IS run with N episodes, and the naive estimate
 from the first N episodes of the reference. Events: ``collision`` (the ego collides), ``any_collision`` (the
-ego or any pair of background vehicles collides) and ``ttc_below_2s`` (the ego collides or its minimum
-time-to-collision falls under 2 s, a common surrogate of a critical conflict). Reported per event: the estimates
-with intervals, whether the IS estimate's interval covers the reference, and the per-episode variance of the IS
-terms against the naive variance p (1 - p) at the reference rate (their ratio is the factor by which IS needs
-fewer episodes).
+ego or any pair of background vehicles collides), ``ttc_below_2s`` (the ego collides or its minimum
+time-to-collision falls under 2 s, a common surrogate of a critical conflict) and ``conflict`` (the ego collides or
+has a conflict of :mod:`tae_env.surrogate_safety`: TTC < 1.5 s, DRAC > 3.4 m/s^2 or a same-lane time headway under
+0.5 s). Reported per event: the estimates with intervals, whether the IS estimate's interval covers the reference,
+the per-episode variance of the IS terms against the naive variance p (1 - p) at the reference rate (their ratio is
+the factor by which IS needs fewer episodes) with a 95 % interval from a joint bootstrap of both runs (each
+resampled on its own), and the IS run's hits: how many, their weights' effective sample size
+(sum w)^2 / sum w^2 and the largest weight's share of their sum. A ratio resting on a few hits, or on one heavy
+weight, is not yet a result.
 
     tae-stress bench importance --env TAE-Stress-Merge-v1 --shift 0.6 --episodes 400 --reference-episodes 4000 \\
         --json benchmarks/results/importance.json
@@ -35,7 +39,7 @@ from generators.atomic_io import atomic_write_json
 from generators.errors import BadInput
 from tae_env.config import json_dict_arg
 
-EVENTS = ("collision", "any_collision", "ttc_below_2s")
+EVENTS = ("collision", "any_collision", "ttc_below_2s", "conflict")
 CRITICAL_TTC_S = 2.0
 BOOTSTRAP_RESAMPLES = 4000
 IS_SEED_BASE = 1_000_000  # the IS run's seeds, disjoint from the reference run's
@@ -55,6 +59,7 @@ def run_episode(task: tuple[str, float, int, dict, int | str]) -> dict:
         "collision": bool(m["collision"]),
         "any_collision": bool(m["collision"] or m["background_collisions"] > 0),
         "ttc_below_2s": bool(m["collision"] or m["min_ttc"] < CRITICAL_TTC_S),
+        "conflict": bool(m["collision"] or m["conflict"]),
         "log_likelihood_ratio": float(m["log_likelihood_ratio"]),
     }
 
@@ -64,6 +69,24 @@ def mean_bootstrap_interval(terms: np.ndarray, seed: int) -> list[float]:
     if terms.std() == 0.0:
         return [float(terms.mean()), float(terms.mean())]
     return bootstrap_interval((terms,), np.mean, np.random.default_rng(seed), BOOTSTRAP_RESAMPLES)
+
+
+def _variance_ratio(ref: np.ndarray, terms: np.ndarray, axis: int = -1) -> np.ndarray:
+    """Naive per-episode variance at the reference's rate over the IS terms' variance (vectorized over ``axis``)."""
+    p = ref.mean(axis=axis)
+    return p * (1.0 - p) / terms.var(axis=axis, ddof=1)
+
+
+def hit_weights(w: np.ndarray) -> dict:
+    """The IS run's hits: their number, the effective sample size of their weights ``w`` [hits] and the largest
+    weight's share of their sum."""
+    if not len(w):
+        return {"hits": 0, "effective_sample_size": 0.0, "max_share": None}
+    return {
+        "hits": len(w),
+        "effective_sample_size": float(w.sum() ** 2 / (w * w).sum()),
+        "max_share": float(w.max() / w.sum()),
+    }
 
 
 def estimate(reference: list[dict], proposal: list[dict], n: int, seed: int = 0) -> dict:
@@ -98,6 +121,12 @@ def estimate(reference: list[dict], proposal: list[dict], n: int, seed: int = 0)
             "importance_covers_reference": bool(ci_is[0] <= p_ref <= ci_is[1]),
             "per_episode_variance": {"naive_at_reference_rate": var_naive, "importance": var_is},
             "variance_ratio_naive_over_importance": (var_naive / var_is) if var_is > 0 else None,
+            "variance_ratio_ci95_joint_bootstrap": (
+                bootstrap_interval((ref, terms), _variance_ratio, np.random.default_rng(seed), BOOTSTRAP_RESAMPLES)
+                if var_is > 0
+                else None
+            ),
+            "importance_hits": hit_weights(w[hit > 0]),
         }
     return out
 
@@ -151,19 +180,26 @@ def run(args: argparse.Namespace, argv: list[str] | None = None, command: str | 
 def markdown(result: dict) -> str:
     """A markdown table of the estimates."""
     lines = [
-        "| event | reference (naive, N) | naive (n) | importance sampled (n) | covers reference | variance ratio |",
-        "|---|---|---|---|---|---|",
+        "| event | reference (naive, N) | naive (n) | importance sampled (n) | covers reference | variance ratio "
+        "[joint bootstrap 95 %] | IS hits (ESS, largest share) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for ev in EVENTS:
         e = result["estimates"][ev]
         r, nv, im = e["reference"], e["naive"], e["importance"]
-        ratio = e["variance_ratio_naive_over_importance"]
+        ratio, ci, hits = (
+            e["variance_ratio_naive_over_importance"],
+            e["variance_ratio_ci95_joint_bootstrap"],
+            e["importance_hits"],
+        )
+        ratio_text = "n/a" if ratio is None else f"{ratio:.2f}x [{ci[0]:.2f}, {ci[1]:.2f}]"
+        share = "n/a" if hits["max_share"] is None else f"{hits['max_share']:.0%}"
         lines.append(
             f"| {ev} | {r['rate']:.2%} [{r['ci95'][0]:.2%}, {r['ci95'][1]:.2%}] ({r['episodes']}) | "
             f"{nv['rate']:.2%} [{nv['ci95'][0]:.2%}, {nv['ci95'][1]:.2%}] ({nv['episodes']}) | "
             f"{im['rate']:.2%} [{im['ci95'][0]:.2%}, {im['ci95'][1]:.2%}] ({im['episodes']}) | "
             f"{'yes' if e['importance_covers_reference'] else 'no'} | "
-            f"{'n/a' if ratio is None else f'{ratio:.2f}x'} |"
+            f"{ratio_text} | {hits['hits']} ({hits['effective_sample_size']:.1f}, {share}) |"
         )
     return "\n".join(lines)
 

@@ -64,12 +64,15 @@ def test_shift_needs_the_sample_program(merge_env):
 
 
 def test_estimator_weights_the_hits():
-    reference = [{"collision": i < 2, "any_collision": i < 10, "ttc_below_2s": i < 20} for i in range(100)]
+    reference = [
+        {"collision": i < 2, "any_collision": i < 10, "ttc_below_2s": i < 20, "conflict": i < 20} for i in range(100)
+    ]
     proposal = [
         {
             "collision": i % 2 == 0,
             "any_collision": True,
             "ttc_below_2s": True,
+            "conflict": i < 10,
             "log_likelihood_ratio": float(np.log(0.1 if i % 2 else 0.04)),
         }
         for i in range(50)
@@ -81,6 +84,16 @@ def test_estimator_weights_the_hits():
     assert out["any_collision"]["importance"]["rate"] == pytest.approx(0.5 * 0.04 + 0.5 * 0.1)
     assert out["collision"]["importance_covers_reference"]
     assert out["collision"]["variance_ratio_naive_over_importance"] > 1.0
+    lo, hi = out["collision"]["variance_ratio_ci95_joint_bootstrap"]
+    assert lo < out["collision"]["variance_ratio_naive_over_importance"] < hi
+    # the 25 collision hits all weigh 0.04: ESS 25, each a 1/25 share; the 10 conflict hits weigh 0.04 and 0.1
+    assert out["collision"]["importance_hits"] == pytest.approx(
+        {"hits": 25, "effective_sample_size": 25.0, "max_share": 0.04}
+    )
+    w = np.array([0.04, 0.1] * 5)
+    conflict = out["conflict"]["importance_hits"]
+    assert conflict["hits"] == 10 and conflict["max_share"] == pytest.approx(0.1 / w.sum())
+    assert conflict["effective_sample_size"] == pytest.approx(w.sum() ** 2 / (w * w).sum())
 
 
 def test_bench_importance_end_to_end(tmp_path):
@@ -98,7 +111,7 @@ def test_bench_importance_end_to_end(tmp_path):
     assert [r["seed"] for r in ref] == [0, 1, 2] and all(r["log_likelihood_ratio"] == 0.0 for r in ref)
     assert len(prop) == 2 and not {r["seed"] for r in prop} & {r["seed"] for r in ref}
     assert all(r["log_likelihood_ratio"] != 0.0 for r in prop)
-    assert set(result["estimates"]) == {"weights", "collision", "any_collision", "ttc_below_2s"}
+    assert set(result["estimates"]) == {"weights", "collision", "any_collision", "ttc_below_2s", "conflict"}
 
 
 def test_bench_importance_rejects_bad_arguments(capsys):
