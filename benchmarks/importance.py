@@ -9,9 +9,15 @@ mean(w * 1[event]) is an unbiased estimate of the event's rate under the natural
 Student-t interval of that mean (and a seeded bootstrap percentile interval beside it).
 
 Three runs on disjoint seeds: a long naive run (the reference), the IS run with N episodes, and the naive estimate
-from the first N episodes of the reference. Events: ``collision`` (the ego collides), ``any_collision`` (the
-ego or any pair of background vehicles collides), ``ttc_below_2s`` (the ego collides or its minimum
-time-to-collision falls under 2 s, a common surrogate of a critical conflict) and ``conflict`` (the ego collides or
+from the first N episodes of the reference. ``--defensive a`` draws the tilted scores from the defensive mixture
+a N(0, 1) + (1 - a) N(-shift, 1) (Hesterberg 1995), whose weights stay below (1 / a) per tilted vehicle.
+``--pilot-shifts`` chooses the shift on seeds of its own first (``--pilot-episodes`` per candidate): the one with
+the smallest second moment mean(w^2 1[event]) of ``--pilot-event``'s IS terms (the per-episode variance up to the
+same p^2) among those with at least ``PILOT_MIN_HITS`` hits; the reported runs never see the pilot's seeds.
+
+Events: ``collision`` (the ego collides), ``any_collision`` (the ego or any pair of background vehicles collides),
+``ttc_below_2s`` (the ego collides or its minimum time-to-collision falls under 2 s, a common surrogate of a
+critical conflict) and ``conflict`` (the ego collides or
 has a conflict of :mod:`tae_env.surrogate_safety`: TTC < 1.5 s, DRAC > 3.4 m/s^2 or a same-lane time headway under
 0.5 s). Reported per event: the estimates with intervals, whether the IS estimate's interval covers the reference,
 the per-episode variance of the IS terms against the naive variance p (1 - p) at the reference rate (their ratio is
@@ -43,14 +49,18 @@ EVENTS = ("collision", "any_collision", "ttc_below_2s", "conflict")
 CRITICAL_TTC_S = 2.0
 BOOTSTRAP_RESAMPLES = 4000
 IS_SEED_BASE = 1_000_000  # the IS run's seeds, disjoint from the reference run's
+PILOT_SEED_BASE = 2_000_000  # the shift pilot's seeds, disjoint from both
+PILOT_MIN_HITS = 3
 
 
-def run_episode(task: tuple[str, float, int, dict, int | str]) -> dict:
-    """One episode of ``env_id`` under ``sample`` behaviors with ``shift`` and ``seed``, highway-env's IDM+MOBIL
-    vehicle as the ego; returns the events and ln p/q of the episode's draws."""
-    env_id, shift, seed, config, tilted = task
+def run_episode(task: tuple[str, float, int, dict, int | str, float]) -> dict:
+    """One episode of ``env_id`` under ``sample`` behaviors with ``shift`` (and the ``defensive`` share) and
+    ``seed``, highway-env's IDM+MOBIL vehicle as the ego; returns the events and ln p/q of the episode's draws."""
+    env_id, shift, seed, config, tilted, defensive = task
     env = idm_ego_env(env_id, config)
     behavior = {"program": "sample", "shift": shift, "shift_vehicles": tilted}
+    if shift != 0.0:
+        behavior["defensive"] = defensive
     info = play_episode(env, seed, options={"behavior": behavior}).info
     m = info["episode_metrics"]
     return {
@@ -131,6 +141,27 @@ def estimate(reference: list[dict], proposal: list[dict], n: int, seed: int = 0)
     return out
 
 
+def choose_shift(records: dict[float, list[dict]], event: str) -> dict:
+    """The pilot's choice among candidate shifts: per shift ``records`` (episodes of :func:`run_episode`), the
+    hits and the second moment mean(w^2 1[event]); the chosen one has the smallest among those with at least
+    ``PILOT_MIN_HITS`` hits (None when no candidate has that many)."""
+    rows = []
+    for shift, recs in records.items():
+        w = np.exp(np.array([r["log_likelihood_ratio"] for r in recs]))
+        hit = np.array([r[event] for r in recs], dtype=float)
+        rows.append(
+            {
+                "shift": shift,
+                "episodes": len(recs),
+                "hits": int(hit.sum()),
+                "second_moment": float(np.mean(w * w * hit)),
+            }
+        )
+    ok = [r for r in rows if r["hits"] >= PILOT_MIN_HITS]
+    chosen = min(ok, key=lambda r: r["second_moment"])["shift"] if ok else None
+    return {"event": event, "min_hits": PILOT_MIN_HITS, "candidates": rows, "chosen_shift": chosen}
+
+
 def run(args: argparse.Namespace, argv: list[str] | None = None, command: str | None = None) -> dict:
     if args.episodes < 2 or args.reference_episodes < args.episodes:
         raise BadInput(
@@ -146,9 +177,32 @@ def run(args: argparse.Namespace, argv: list[str] | None = None, command: str | 
             tilted = int(tilted)
         except ValueError:
             raise BadInput(f"--tilted {args.tilted!r}: expected 'all' or an integer k >= 0") from None
+    if not 0.0 <= args.defensive < 1.0:
+        raise BadInput(f"--defensive must be a share in [0, 1), got {args.defensive}")
     t0 = time.perf_counter()
-    ref_tasks = [(args.env, 0.0, args.seed + i, config, tilted) for i in range(args.reference_episodes)]
-    is_tasks = [(args.env, args.shift, IS_SEED_BASE + args.seed + i, config, tilted) for i in range(args.episodes)]
+    pilot = None
+    if args.pilot_shifts:
+        if any(s <= 0.0 for s in args.pilot_shifts) or args.pilot_episodes < 1:
+            raise BadInput(f"--pilot-shifts must be > 0 and --pilot-episodes >= 1, got {args.pilot_shifts}")
+        records = {}
+        for s in args.pilot_shifts:
+            tasks = [
+                (args.env, s, PILOT_SEED_BASE + args.seed + i, config, tilted, args.defensive)
+                for i in range(args.pilot_episodes)
+            ]
+            records[s] = run_tasks(run_episode, tasks, workers=args.workers, desc=f"pilot shift {s:+g}")
+        pilot = choose_shift(records, args.pilot_event)
+        if pilot["chosen_shift"] is None:
+            raise BadInput(
+                f"no pilot shift reached {PILOT_MIN_HITS} {args.pilot_event} hits in {args.pilot_episodes} episodes "
+                f"({pilot['candidates']}); give larger shifts or more --pilot-episodes"
+            )
+        args.shift = pilot["chosen_shift"]
+    ref_tasks = [(args.env, 0.0, args.seed + i, config, tilted, 0.0) for i in range(args.reference_episodes)]
+    is_tasks = [
+        (args.env, args.shift, IS_SEED_BASE + args.seed + i, config, tilted, args.defensive)
+        for i in range(args.episodes)
+    ]
     reference = run_tasks(run_episode, ref_tasks, workers=args.workers, desc="naive (reference)")
     proposal = run_tasks(run_episode, is_tasks, workers=args.workers, desc=f"proposal shift {args.shift:+g}")
     result = header("importance", argv)
@@ -160,10 +214,15 @@ def run(args: argparse.Namespace, argv: list[str] | None = None, command: str | 
             "ego": IDM_EGO,
             "env_config": config,
             "shift_sigma": args.shift,
+            "defensive_share": args.defensive,
+            "shift_pilot": pilot,
             "tilted_vehicles": tilted,
             "seeds": {
                 "reference": [args.seed, args.seed + args.reference_episodes - 1],
                 "importance": [IS_SEED_BASE + args.seed, IS_SEED_BASE + args.seed + args.episodes - 1],
+                "pilot": [PILOT_SEED_BASE + args.seed, PILOT_SEED_BASE + args.seed + args.pilot_episodes - 1]
+                if pilot
+                else None,
             },
             "wall_s": time.perf_counter() - t0,
             "estimates": estimate(reference, proposal, args.episodes, seed=args.seed),
@@ -212,6 +271,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="3",
         help="background vehicles whose draws are tilted: k nearest the ego's spawn place, or 'all' (%(default)s)",
     )
+    p.add_argument(
+        "--defensive", type=float, default=0.0, help="share of untilted draws in a defensive mixture (%(default)s)"
+    )
+    p.add_argument("--pilot-shifts", type=float, nargs="+", help="choose the shift among these on pilot seeds")
+    p.add_argument("--pilot-episodes", type=int, default=100, help="pilot episodes per candidate (%(default)s)")
+    p.add_argument("--pilot-event", choices=EVENTS, default="conflict", help="the pilot's event (%(default)s)")
     p.add_argument("--env-config", help="extra env config as JSON")
     p.add_argument("--episodes", type=int, default=400, help="episodes of the IS run and the naive estimate")
     p.add_argument("--reference-episodes", type=int, default=4000, help="episodes of the long naive run")

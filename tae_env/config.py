@@ -55,6 +55,7 @@ DEFAULT_BEHAVIOR: dict[str, Any] = {
     "affected": "all",
     "shift": 0.0,
     "shift_vehicles": "all",
+    "defensive": 0.0,
 }
 
 
@@ -236,6 +237,11 @@ def validate_behavior(spec: Any, vehicles_count: int, key: str = "behavior") -> 
         raise _fail(f"{key}.shift_vehicles", k, '"all" or an integer k >= 0 (the k background vehicles tilted)')
     if out["program"] != "sample" and out["shift"] != 0.0:
         raise _fail(f"{key}.shift", out["shift"], '0 unless program is "sample"')
+    out["defensive"] = float(_number(f"{key}.defensive", out["defensive"], 0.0, 1.0))
+    if out["defensive"] >= 1.0 or (out["defensive"] > 0.0 and out["shift"] == 0.0):
+        raise _fail(
+            f"{key}.defensive", out["defensive"], "a share in [0, 1) of untilted draws, above 0 only with a shift"
+        )
     if out["program"] not in ("sweep",) and out["intention"] is not None:
         raise _fail(f"{key}.intention", out["intention"], 'None unless program is "sweep"')
     return out

@@ -444,8 +444,9 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
     screen_height, centering_position, scaling, show_trajectories, render_agent, real_time_rendering. Own keys:
     ``behavior`` (a program name or ``{"program": "sample" | "encode" | "sweep" | "fixed", "offset": sigma (sweep),
     "intention": None | "keep" | "left" | "right" (sweep), "values": [{"headway_s" or "aggressiveness", "intention"},
-    ...] (fixed, nearest to the ego first), "affected": "all" | k, "shift": sigma (sample)}``; override per episode with
-    ``reset(options={"behavior": ...})``), checkpoint, replan_interval, idm_share, ego_vehicle_type, ego_spawn_fraction,
+    ...] (fixed, nearest to the ego first), "affected": "all" | k, "shift": sigma, "shift_vehicles": "all" | k,
+    "defensive": share (sample)}``; override per episode with ``reset(options={"behavior": ...})``), checkpoint,
+    replan_interval, idm_share, ego_vehicle_type, ego_spawn_fraction,
     collision_penalty, risky_distance (0.5 m), gap_acceptance (``{"fraction": 0.3, "min_gap_m": 4.0, "horizon_s": 1.0,
     "imposed_decel_mps2": 1.0, "decel_exponent": 4.0}``: a lane change waits for front and rear bumper gaps of at least
     ``max(min_gap_m, fraction * tau * v)`` in which neither the new follower nor the changer itself, closing for
@@ -469,8 +470,10 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
 
     Programs: ``sample`` draws each vehicle's aggressiveness from the prior and its intention from the training
     data's class frequencies (with ``shift`` s, the background draws come from N(-s, 1) instead of the prior
-    N(0, 1) of the score u, a proposal s sigma more aggressive for importance sampling;
-    ``info["log_likelihood_ratio"]`` at reset and in ``episode_metrics`` is ln p/q of the episode's draws);
+    N(0, 1) of the score u, a proposal s sigma more aggressive for importance sampling, for the ``shift_vehicles``
+    nearest the ego's spawn place; with ``defensive`` a, from the defensive mixture a N(0, 1) + (1 - a) N(-s, 1),
+    whose likelihood ratio stays below 1 / a per draw; ``info["log_likelihood_ratio"]`` at reset and in
+    ``episode_metrics`` is ln p/q of the episode's draws);
     ``encode`` keeps TAE's most likely values (encoded at reset; intentions re-encoded at every replan); ``sweep``
     adds ``offset`` sigma to the encoded aggressiveness and optionally forces an intention; ``fixed`` sets explicit
     values. Commanded lane changes end (back to keep) when done; infeasible ones (no lane on that side) become keep

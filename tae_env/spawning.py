@@ -87,7 +87,8 @@ def spawn_scene(
     """Place the ego and the background vehicles in lane queues with prior-drawn time headways.
 
     Args:
-        rng: the env's generator (draw order: ego lane, chains, speeds, scores, IDM share, queue jitter).
+        rng: the env's generator (draw order: ego lane, chains, speeds, scores, IDM share, queue jitter, then the
+            defensive mixture's choices).
         cfg: the env's validated config; scenario: "highway" or "merge"; lanes: the road's lane table.
         policy: TAE (its prior mu, sigma); spec: the episode's behavior spec; obstacles: highway-env obstacles.
 
@@ -108,15 +109,25 @@ def spawn_scene(
     u_spawn = rng.standard_normal(n_bg + 1)
     idm = rng.random(n_bg) < cfg["idm_share"]
     jitter = rng.uniform(0.0, 20.0, size=len(chains))
-    # an importance-sampling proposal: the tilted background draws come from N(-shift, 1), not N(0, 1)
+    # an importance-sampling proposal: the tilted background draws come from N(-shift, 1), not N(0, 1) (with
+    # ``defensive`` alpha from the mixture alpha N(0, 1) + (1 - alpha) N(-shift, 1))
     shift = spec["shift"] if spec["program"] == "sample" else 0.0
     tilted = np.zeros(n_bg + 1, dtype=bool)
     if shift != 0.0:
         tilted[nearest_in_queue(lt, mu, cfg, chains, chain_of, ego_chain, jitter, spec["shift_vehicles"])] = True
-    u_spawn[tilted] -= shift
+    alpha = spec["defensive"] if shift != 0.0 else 0.0
+    if alpha > 0.0:  # a defensive mixture: each tilted draw is an untilted one with probability alpha
+        shifted = np.flatnonzero(tilted)[rng.random(int(tilted.sum())) >= alpha]
+        u_spawn[shifted] -= shift
+    else:
+        u_spawn[tilted] -= shift
     proposal_tilted = np.flatnonzero(tilted)
     spawn_draws = u_spawn.copy()
-    log_likelihood_ratio = float(np.sum(shift * u_spawn[tilted] + 0.5 * shift * shift))  # ln p/q
+    # ln p/q per tilted draw: q/p = alpha + (1 - alpha) exp(-shift u - shift^2 / 2), the N(-shift, 1) part's ratio
+    ln_q_over_p = -shift * u_spawn[tilted] - 0.5 * shift * shift
+    if alpha > 0.0:
+        ln_q_over_p = np.logaddexp(math.log(alpha), math.log1p(-alpha) + ln_q_over_p)
+    log_likelihood_ratio = float(-np.sum(ln_q_over_p))
     tau = np.exp(mu + sigma * u_spawn)
     # queue per chain, from the back: (vehicle, is_ego); the ego sits at ego_spawn_fraction of its queue
     speed_all = np.concatenate([[25.0], speeds])

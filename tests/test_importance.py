@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import tae_env  # noqa: F401
-from benchmarks.importance import estimate
+from benchmarks.importance import PILOT_MIN_HITS, choose_shift, estimate
 
 
 @pytest.fixture(scope="module")
@@ -45,6 +45,36 @@ def test_tilted_draws_and_their_likelihood_ratio(merge_env):
     # the choice does not depend on the draws: another shift tilts the same vehicles
     _reset(merge_env, 7, shift=2.0, shift_vehicles=3)
     np.testing.assert_array_equal(merge_env.proposal_tilted, tilted)
+
+
+def test_defensive_mixture_draws_and_its_bounded_likelihood_ratio(merge_env):
+    """With ``defensive`` a each tilted draw keeps its prior value with probability a, else is shifted; ln p/q per
+    draw is -ln(a + (1 - a) exp(-s u - s^2 / 2)), so every weight stays below (1 / a) ** tilted."""
+    _reset(merge_env, 11)
+    plain = merge_env.spawn_draws.copy()
+    kept = 0
+    for seed in range(11, 41):
+        _reset(merge_env, seed)
+        plain = merge_env.spawn_draws.copy()
+        info = _reset(merge_env, seed, shift=1.0, shift_vehicles=4, defensive=0.5)
+        tilted = merge_env.proposal_tilted
+        moved = plain[tilted] - merge_env.spawn_draws[tilted]
+        assert np.all(np.isclose(moved, 0.0) | np.isclose(moved, 1.0))
+        kept += int(np.isclose(moved, 0.0).sum())
+        u = merge_env.spawn_draws[tilted]
+        want = -np.sum(np.log(0.5 + 0.5 * np.exp(-u - 0.5)))
+        assert info["log_likelihood_ratio"] == pytest.approx(float(want))
+        assert info["log_likelihood_ratio"] < 4 * np.log(2.0)
+    assert 30 < kept < 90  # about half of the 120 tilted draws keep their prior value
+    w = [
+        np.exp(_reset(merge_env, 500 + s, shift=1.0, shift_vehicles=3, defensive=0.3)["log_likelihood_ratio"])
+        for s in range(150)
+    ]
+    assert abs(np.mean(w) - 1.0) < 0.2  # E_q[p/q] = 1 under the mixture too
+    with pytest.raises(ValueError, match="defensive"):
+        merge_env.reset(seed=0, options={"behavior": {"program": "sample", "defensive": 0.5}})
+    with pytest.raises(ValueError, match="defensive"):
+        merge_env.reset(seed=0, options={"behavior": {"program": "sample", "shift": 1.0, "defensive": 1.0}})
 
 
 def test_weights_average_to_one_under_the_proposal(merge_env):
@@ -121,3 +151,14 @@ def test_bench_importance_rejects_bad_arguments(capsys):
     assert "--reference-episodes >= --episodes" in capsys.readouterr().err
     assert main(["bench", "importance", "--shift", "0"]) == 2
     assert "--shift must be > 0" in capsys.readouterr().err
+
+
+def test_the_pilot_chooses_the_shift_with_the_smallest_second_moment_among_those_with_hits():
+    def recs(hits: int, w: float, n: int = 20) -> list[dict]:
+        return [{"conflict": i < hits, "log_likelihood_ratio": float(np.log(w))} for i in range(n)]
+
+    pilot = choose_shift({0.3: recs(8, 0.9), 0.6: recs(10, 0.5), 1.2: recs(PILOT_MIN_HITS - 1, 0.01)}, "conflict")
+    assert pilot["chosen_shift"] == 0.6  # 1.2's tiny weights rest on too few hits
+    assert [r["hits"] for r in pilot["candidates"]] == [8, 10, PILOT_MIN_HITS - 1]
+    assert pilot["candidates"][1]["second_moment"] == pytest.approx(10 / 20 * 0.25)
+    assert choose_shift({1.0: recs(0, 1.0)}, "conflict")["chosen_shift"] is None
