@@ -127,7 +127,7 @@ def spawn_scene(
     ln_q_over_p = -shift * u_spawn[tilted] - 0.5 * shift * shift
     if alpha > 0.0:
         ln_q_over_p = np.logaddexp(math.log(alpha), math.log1p(-alpha) + ln_q_over_p)
-    log_likelihood_ratio = float(-np.sum(ln_q_over_p))
+    log_likelihood_ratio = float(np.sum(-ln_q_over_p))
     tau = np.exp(mu + sigma * u_spawn)
     # queue per chain, from the back: (vehicle, is_ego); the ego sits at ego_spawn_fraction of its queue
     speed_all = np.concatenate([[25.0], speeds])
