@@ -200,10 +200,12 @@ def spawn_scene(
 def respace_to_commanded(scene: Scene, spawn_chain: np.ndarray) -> None:
     """Move every spawned vehicle along its lane chain so that each TAE vehicle starts at the front-to-front gap of
     its commanded time headway (``scene.drivers.u_fixed``, after the behavior program): ``max(tau v, 12 m) /
-    vehicles_density``, as :func:`spawn_scene` spaces the prior's draws. The back of each queue stays where it was,
-    the queue's order, lanes and speeds are kept, and the gaps behind the ego and IDM vehicles are unchanged. A queue
-    that would run past its chain's end less 80 m has its gaps shrunk by a common factor. The history is backfilled
-    anew at constant velocity, and the next replan encodes the new layout.
+    vehicles_density``, as :func:`spawn_scene` spaces the prior's draws; the gaps behind the ego and IDM vehicles
+    are unchanged. The ego never moves (every setting of a seed starts it at the same place, as the replay ego
+    needs): in each queue the vehicle nearest the ego's x stays, those ahead and behind are respaced from it, and a
+    part that would run past its chain's end less 80 m, or before its start plus 10 m, has its gaps shrunk by a
+    common factor. Order, lanes and speeds are kept. The history is backfilled anew at constant velocity, and the
+    next replan encodes the new layout.
 
     Args:
         scene: a scene just spawned and with behaviors assigned (before the first replan).
@@ -213,20 +215,27 @@ def respace_to_commanded(scene: Scene, spawn_chain: np.ndarray) -> None:
     mu, sigma = scene.tae_prior
     density = scene.config["vehicles_density"]
     n_moving = len(spawn_chain)
-    chains = lt.chains()
-    for c, chain in enumerate(chains):
+    x_ego = s.x[0]
+    for c, chain in enumerate(lt.chains()):
         rows = np.flatnonzero(spawn_chain == c)
         if len(rows) < 2:
             continue
         rows = rows[np.argsort(s.x[rows], kind="stable")]  # from the back
-        gaps = np.diff(s.x[rows])
+        gaps = np.diff(s.x[rows])  # gaps[k]: from rows[k] to rows[k + 1]
         tae = s.kind[rows[:-1]] == TAE
         tau = np.exp(mu + sigma * scene.drivers.u_fixed[rows[:-1]])
         gaps[tae] = np.maximum(tau[tae] * s.speed[rows[:-1]][tae], 12.0) / density
-        room = lt.x_end[chain[-1]] - 80.0 - s.x[rows[0]]
-        if gaps.sum() > room:
-            gaps *= max(room, 0.0) / gaps.sum()
-        s.x[rows[1:]] = s.x[rows[0]] + np.cumsum(gaps)
+        k = int(np.argmin(np.abs(s.x[rows] - x_ego)))  # the anchor (the ego itself in its own queue)
+        x0 = s.x[rows[k]]
+        ahead, behind = gaps[k:], gaps[:k][::-1]
+        room_ahead = lt.x_end[chain[-1]] - 80.0 - x0
+        room_behind = x0 - (lt.x_start[chain[0]] + 10.0)
+        if ahead.sum() > room_ahead:
+            ahead = ahead * max(room_ahead, 0.0) / ahead.sum()
+        if behind.sum() > room_behind:
+            behind = behind * max(room_behind, 0.0) / behind.sum()
+        s.x[rows[k + 1 :]] = x0 + np.cumsum(ahead)
+        s.x[rows[:k][::-1]] = x0 - np.cumsum(behind)
         s.y[rows] = lt.chain_centre(chain, s.x[rows])
     lane, off, on_road, centre, lane_heading = lt.locate(s.x, s.y)
     moving = np.arange(n_moving)

@@ -520,25 +520,31 @@ def test_v1_drives_with_its_own_checkpoint_and_the_latent_governed_defaults():
 
 @pytest.mark.parametrize("offset", [-2.0, 1.5])
 def test_commanded_spawn_spacing_starts_each_driver_at_its_commanded_headway(offset):
-    """With ``spawn_spacing`` "commanded" every TAE vehicle starts at the front-to-front gap of its swept headway to
-    the next vehicle of its lane queue (``max(tau v, 12 m)``); the queues keep their order, and the ego sits where
-    its row is. With "prior" the gaps are those of the spawn's own draws, whatever the offset."""
+    """With ``spawn_spacing`` "commanded" every TAE vehicle ahead of the ego's place starts at the front-to-front gap
+    of its swept headway to the next vehicle of its lane queue (``max(tau v, 12 m)``; behind it the road's start may
+    shrink the gaps); the ego starts where it does under ``sample`` on the same seed. With "prior" the gaps are
+    those of the spawn's own draws, whatever the offset."""
+    ref = make("TAE-Stress-v1", vehicles_count=20)
+    ref.reset(seed=5, options={"behavior": {"program": "sample"}})
     env = make("TAE-Stress-v1", vehicles_count=20)
     env.reset(seed=5, options={"behavior": {"program": "sweep", "offset": offset}})
     s, d = env.traffic, env.scene.drivers
     mu, sigma = env.scene.tae_prior
     checked = 0
+    moving = np.arange(s.n) < len(env.bg_rows) + 1
     for lane in np.unique(s.lane[env.bg_rows]):
-        rows = np.flatnonzero(s.active & (s.lane == lane) & (np.arange(s.n) < len(env.bg_rows) + 1))
+        rows = np.flatnonzero(s.active & (s.lane == lane) & moving)
         rows = rows[np.argsort(s.x[rows])]
         for back, front in zip(rows[:-1], rows[1:], strict=True):
-            if s.kind[back] == TAE:
+            if s.kind[back] == TAE and s.x[back] >= s.x[0]:
                 want = max(np.exp(mu + sigma * d.u_fixed[back]) * s.speed[back], 12.0)
                 assert s.x[front] - s.x[back] == pytest.approx(want, rel=1e-9)
                 checked += 1
-    assert checked >= 10
+    assert checked >= 5
     ego = env.unwrapped.controlled_vehicles[0]
     np.testing.assert_allclose(ego.position, [s.x[0], s.y[0]])
+    np.testing.assert_array_equal(ego.position, ref.unwrapped.controlled_vehicles[0].position)
+    assert s.on_road[moving].all()
     states, _ = env.history.ordered()
     np.testing.assert_allclose(states[env.bg_rows, -1, 0], s.x[env.bg_rows])
     prior = make("TAE-Stress-v1", vehicles_count=20, spawn_spacing="prior")
