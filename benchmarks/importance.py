@@ -40,10 +40,10 @@ import numpy as np
 
 from agents.rollouts import IDM_EGO, idm_ego_env, play_episode, run_tasks
 from agents.statistics import bootstrap_interval, mean_interval, wilson_interval
-from benchmarks.report import command_main, header, publish
+from benchmarks.report import command_main, header, provenance, publish
 from generators.atomic_io import atomic_write_json
 from generators.errors import BadInput
-from tae_env.config import json_dict_arg
+from tae_env.config import env_checkpoint_identity, json_dict_arg
 
 EVENTS = ("collision", "any_collision", "ttc_below_2s", "conflict")
 CRITICAL_TTC_S = 2.0
@@ -211,6 +211,7 @@ def run(args: argparse.Namespace, argv: list[str] | None = None, command: str | 
     result.update(
         {
             "env": args.env,
+            "checkpoint": env_checkpoint_identity(args.env, config.get("checkpoint")),
             "ego": IDM_EGO,
             "env_config": config,
             "shift_sigma": args.shift,
@@ -232,7 +233,7 @@ def run(args: argparse.Namespace, argv: list[str] | None = None, command: str | 
     print(markdown(result))
     publish({k: v for k, v in result.items() if k != "episodes"}, None)
     if args.json:
-        atomic_write_json(Path(args.json), result)
+        atomic_write_json(Path(args.json), {**result, "provenance": provenance(result)})
     return result
 
 
