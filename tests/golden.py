@@ -220,8 +220,8 @@ def _with_cached_kernels(name: str) -> Any:
     """Case ``name`` computed in a new Python process whose numba kernels load from numba's cache.
 
     The ``cpu`` backend's kernels give other last bits when numba compiles them in the running process than when
-    it loads them from its cache (measured on an AVX-512 machine; the cause inside numba is not traced yet); a test
-    process may have compiled them already, so the cases that run them run in a process of their own,
+    it loads them from its cache (the fastmath callee of the cached decoder, see :mod:`generators.cpu_kernels`);
+    a test process may have compiled them already, so the cases that run them run in a process of their own,
     after a first process (once) has written the cache.
     """
     root = str(Path(__file__).resolve().parents[1])
