@@ -21,7 +21,6 @@ import hashlib
 import io
 import json
 import os
-import subprocess
 import sys
 import tempfile
 from contextlib import redirect_stdout
@@ -213,33 +212,8 @@ def help_case() -> dict[str, Any]:
             os.environ["COLUMNS"] = old
 
 
-_KERNEL_CACHE_WARM: list[bool] = []
-
-
-def _with_cached_kernels(name: str) -> Any:
-    """Case ``name`` computed in a new Python process whose numba kernels load from numba's cache.
-
-    The ``cpu`` backend's kernels give other last bits when numba compiles them in the running process than when
-    it loads them from its cache (the fastmath callee of the cached decoder, see :mod:`generators.cpu_kernels`);
-    a test process may have compiled them already, so the cases that run them run in a process of their own,
-    after a first process (once) has written the cache.
-    """
-    root = str(Path(__file__).resolve().parents[1])
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
-    if not _KERNEL_CACHE_WARM:
-        warm = (
-            "import gymnasium as gym, tae_env; [gym.make(i).unwrapped.reset(seed=0) for i in sorted(tae_env.ENV_IDS)]"
-        )
-        subprocess.run([sys.executable, "-c", warm], check=True, env=env, capture_output=True, cwd=root)
-        _KERNEL_CACHE_WARM.append(True)
-    code = f"import json; from tests import golden; print(json.dumps(golden.cases(direct=True)[{name!r}]()))"
-    done = subprocess.run([sys.executable, "-c", code], check=True, env=env, capture_output=True, text=True, cwd=root)
-    return json.loads(done.stdout.strip().splitlines()[-1])
-
-
-def cases(direct: bool = False) -> dict[str, Any]:
-    """Name -> zero-argument function of every golden case (those that run the ``cpu`` backend's kernels in a
-    process of their own unless ``direct``, see :func:`_with_cached_kernels`)."""
+def cases() -> dict[str, Any]:
+    """Name -> zero-argument function of every golden case."""
     import tae_env
 
     out: dict[str, Any] = {}
@@ -250,9 +224,6 @@ def cases(direct: bool = False) -> dict[str, Any]:
     out["sweep"] = sweep_case
     out["generator"] = generator_case
     out["help"] = help_case
-    if not direct:
-        for name in [n for n in out if n == "sweep" or n.endswith(" cpu")]:
-            out[name] = lambda n=name: _with_cached_kernels(n)
     return out
 
 
