@@ -32,6 +32,25 @@ def _comparable(result: dict) -> dict:
     return out
 
 
+def assert_same_records(actual, expected, path: str = "") -> None:
+    """Equal structure, strings, booleans and integers; floats equal to 1e-6 relative. Episodes run in another
+    process may differ in the last bits: numba's ``cpu`` kernels compiled in a process differ there from those
+    loaded from its cache."""
+    if isinstance(expected, dict):
+        assert isinstance(actual, dict) and set(actual) == set(expected), f"{path}: keys differ"
+        for k in expected:
+            assert_same_records(actual[k], expected[k], f"{path}/{k}")
+    elif isinstance(expected, list):
+        assert isinstance(actual, list) and len(actual) == len(expected), f"{path}: lengths differ"
+        for i, (a, e) in enumerate(zip(actual, expected, strict=True)):
+            assert_same_records(a, e, f"{path}[{i}]")
+    elif isinstance(expected, float) and not isinstance(expected, bool):
+        assert isinstance(actual, (float, int)), f"{path}: {actual!r} is not a number"
+        assert actual == pytest.approx(expected, rel=1e-6, abs=1e-9, nan_ok=True), f"{path}: {actual} != {expected}"
+    else:
+        assert actual == expected, f"{path}: {actual!r} != {expected!r}"
+
+
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory) -> tuple[Path, dict]:
     """An uninterrupted local run of CONFIG in this process."""
@@ -109,11 +128,11 @@ def test_kill_and_resume_equals_uninterrupted_run(tmp_path, reference):
     assert (
         rerun["run"]["episodes_resumed"] >= 3 and rerun["run"]["episodes_run"] == 12 - rerun["run"]["episodes_resumed"]
     )
-    assert rerun["episodes"] == ref["episodes"]
-    assert _comparable(rerun) == _comparable(ref)
-    assert (
-        json.loads((out / "sweep.json").read_text())["settings"]
-        == json.loads((ref_dir / "sweep.json").read_text())["settings"]
+    assert_same_records(rerun["episodes"], ref["episodes"])
+    assert_same_records(_comparable(rerun), _comparable(ref))
+    assert_same_records(
+        json.loads((out / "sweep.json").read_text())["settings"],
+        json.loads((ref_dir / "sweep.json").read_text())["settings"],
     )
     assert results.read_bytes().endswith(b"\n") and len(results.read_bytes().splitlines()) == 13
 
@@ -127,8 +146,8 @@ def test_ray_backend_gives_the_same_records(tmp_path, reference):
     finally:
         ray.shutdown()
     assert result["run"]["backend"] == "ray" and result["run"]["episodes_run"] == 12
-    assert result["episodes"] == ref["episodes"]
-    assert _comparable(result) == _comparable(ref)
+    assert_same_records(result["episodes"], ref["episodes"])
+    assert_same_records(_comparable(result), _comparable(ref))
 
 
 def test_ray_backend_without_ray_is_a_clear_error(tmp_path, monkeypatch):
