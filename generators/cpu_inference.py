@@ -17,8 +17,8 @@ import torch
 
 from generators.car_following import DT_S, SUBSTEP_S
 from generators.cpu_kernels import crop_and_windows, decode_plans, encode_scene, history_cnn, lane_windows
-from generators.tae import POS_SCALE_M, TAE
-from generators.tae_features import lane_kinematics
+from generators.tae import TAE
+from generators.tae_features import POS_SCALE_M, lane_kinematics
 
 #: Kernels of :mod:`generators.cpu_kernels` that callers import from here.
 __all__ = ["CpuTAE", "crop_and_windows", "lane_windows"]
@@ -55,7 +55,9 @@ class CpuTAE:
         if [int(cv.dilation[0]) for cv in act.convs] != [1, 2, 4] or [int(cv.kernel_size[0]) for cv in act.convs] != [
             3
         ] * 3:
-            raise ValueError("CpuTAE supports the history CNN of generators.tae.ActorNet (kernel 3, dilations 1, 2, 4)")
+            raise ValueError(
+                "CpuTAE supports the history CNN of generators.tae_features.ActorNet (kernel 3, dilations 1, 2, 4)"
+            )
         # im2col weights [(tap, in) + 1, out]: rows tap by tap, then the bias (the buffers' last column is ones)
         self._convs = tuple(
             np.ascontiguousarray(

@@ -35,46 +35,15 @@ from torch.nn import functional as fnn
 
 from generators.car_following import DT_S, SUBSTEP_S, car_following_rollout
 from generators.tae_features import (
-    LEADER_LATERAL_M,
-    NO_LEADER_GAP_M,
     POS_SCALE_M,
-    SPEED_SCALE_MPS,
-    ActorNet,
-    Attention,
     FeatureExtractor,
-    LaneGraphNet,
     actor_inputs,
     lane_kinematics,
-    leader_features,
     leader_state,
 )
 
 N_INTENTIONS = 3
 VARIANTS = ("tae", "vanilla")
-#: Public names, including those of the feature extractor (generators.tae_features) and of the rollout
-#: (generators.car_following), which are importable from here as before.
-__all__ = [
-    "DT_S",
-    "LEADER_LATERAL_M",
-    "NO_LEADER_GAP_M",
-    "N_INTENTIONS",
-    "POS_SCALE_M",
-    "SPEED_SCALE_MPS",
-    "SUBSTEP_S",
-    "TAE",
-    "VARIANTS",
-    "ActorNet",
-    "Attention",
-    "FeatureExtractor",
-    "LaneGraphNet",
-    "TAEConfig",
-    "actor_inputs",
-    "car_following_rollout",
-    "encode_lane_graph",
-    "leader_features",
-    "leader_state",
-    "scene_context",
-]
 
 
 @dataclass(frozen=True)

@@ -46,8 +46,8 @@ from generators.latent_sets import (
     generation_latents,
     sample_priors,
 )
-from generators.tae import N_INTENTIONS, TAE, TAEConfig, leader_state
-from generators.tae_features import MODEL_KEYS, model_inputs
+from generators.tae import N_INTENTIONS, TAE, TAEConfig
+from generators.tae_features import MODEL_KEYS, leader_state, model_inputs
 from generators.training_config import TrainConfig
 
 

@@ -41,6 +41,16 @@ class SpawnDraws:
     spawn_chain: np.ndarray
 
 
+#: Smallest front-to-front spawn gap (m) at density 1.
+MIN_SPAWN_GAP_M = 12.0
+
+
+def queue_gap(tau_s: np.ndarray | float, speed_mps: np.ndarray | float, density: float) -> np.ndarray:
+    """Front-to-front spawn gap (m) behind a vehicle of time headway ``tau_s`` at ``speed_mps`` (arrays broadcast):
+    ``max(tau v, MIN_SPAWN_GAP_M) / density``."""
+    return np.maximum(np.asarray(tau_s) * np.asarray(speed_mps), MIN_SPAWN_GAP_M) / density
+
+
 def queue_members(chain_of: np.ndarray, ego_chain: int, c: int, ego_spawn_fraction: float) -> list[int]:
     """Vehicle ids (0 = ego, background i + 1) of chain ``c``'s spawn queue, from the back."""
     members = list(np.flatnonzero(chain_of == c) + 1)
@@ -64,7 +74,7 @@ def nearest_in_queue(
     so that the choice does not depend on the aggressiveness draws."""
     if k == "all":
         return np.arange(1, len(chain_of) + 1)
-    gap = max(math.exp(mu) * 25.0, 12.0) / cfg["vehicles_density"]
+    gap = float(queue_gap(math.exp(mu), 25.0, cfg["vehicles_density"]))
     nominal = np.zeros(len(chain_of) + 1)
     lane_apart = np.zeros(len(chain_of) + 1)
     for c, chain in enumerate(chains):
@@ -131,7 +141,7 @@ def spawn_scene(
     tau = np.exp(mu + sigma * u_spawn)
     # queue per chain, from the back: (vehicle, is_ego); the ego sits at ego_spawn_fraction of its queue
     speed_all = np.concatenate([[25.0], speeds])
-    gap = np.maximum(tau * speed_all, 12.0) / cfg["vehicles_density"]
+    gap = queue_gap(tau, speed_all, cfg["vehicles_density"])
     xs = np.full(n_bg + 1, np.nan)
     for c, chain in enumerate(chains):
         members = queue_members(chain_of, ego_chain, c, cfg["ego_spawn_fraction"])
@@ -224,7 +234,7 @@ def respace_to_commanded(scene: Scene, spawn_chain: np.ndarray) -> None:
         gaps = np.diff(s.x[rows])  # gaps[k]: from rows[k] to rows[k + 1]
         tae = s.kind[rows[:-1]] == TAE
         tau = np.exp(mu + sigma * scene.drivers.u_fixed[rows[:-1]])
-        gaps[tae] = np.maximum(tau[tae] * s.speed[rows[:-1]][tae], 12.0) / density
+        gaps[tae] = queue_gap(tau[tae], s.speed[rows[:-1]][tae], density)
         k = int(np.argmin(np.abs(s.x[rows] - x_ego)))  # the anchor (the ego itself in its own queue)
         x0 = s.x[rows[k]]
         ahead, behind = gaps[k:], gaps[:k][::-1]

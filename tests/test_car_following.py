@@ -21,7 +21,8 @@ import torch
 from generators.car_following import STRING_MARGIN, car_following_rollout
 from generators.cpu_inference import CpuTAE
 from generators.knob_authority import REACHABLE_ACCEL_MPS2, required_acceleration
-from generators.tae import NO_LEADER_GAP_M, TAE, TAEConfig, encode_lane_graph, scene_context
+from generators.tae import TAE, TAEConfig, encode_lane_graph, scene_context
+from generators.tae_features import NO_LEADER_GAP_M
 from tests.test_cpu_inference import random_scene
 
 ATOL_F32_M = 2e-4

@@ -9,9 +9,11 @@ import pytest
 import torch
 
 from generators import dataset as ds
+from generators.car_following import car_following_rollout
 from generators.checkpoint import save_checkpoint
 from generators.evaluation import evaluate, markdown_table
-from generators.tae import TAE, TAEConfig, car_following_rollout, leader_state, scene_context
+from generators.tae import TAE, TAEConfig, scene_context
+from generators.tae_features import leader_state
 from generators.training import TAETrainer, TrainConfig, prior_from_labels
 from generators.windows import WindowConfig, cut_windows
 from tae_env.cli import main
@@ -197,7 +199,7 @@ def test_public_api_knobs(tiny_dataset, tmp_path):
 
 def test_projected_attention_equals_attention():
     """Projecting shared keys once (the closed-loop path) gives the same attention as projecting per pair."""
-    from generators.tae import Attention
+    from generators.tae_features import Attention
 
     torch.manual_seed(0)
     att = Attention(16, 12, 16)
