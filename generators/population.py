@@ -11,7 +11,12 @@ style bins); the numbers and where they come from:
   so the jam gap and the leader's length are not added on top of ``H``), floored by ``T_MIN_S``.
 * **Car following**: the improved IDM (IIDM) of Treiber & Kesting, *Traffic Flow Dynamics* (2013, sec. 11.3.7), whose
   steady-state gap equals the desired gap (plain IDM's is larger by ``1/sqrt(1 - (v/v0)^4)``), with IDM exponent 4
-  and the intelligent braking term ``v dv / (2 sqrt(a b))``.
+  and the intelligent braking term ``v dv / (2 sqrt(a b))``, blended as in the ACC model of Kesting, Treiber &
+  Helbing (2010, "Enhanced intelligent driver model to access the impact of driving strategies on traffic capacity",
+  coolness 0.99) with the constant-acceleration heuristic (:func:`acc_blend`): a driver brakes about its
+  comfortable deceleration, not the IIDM's emergency braking, when a car that is not slower cuts in close ahead, as
+  human drivers do. MOBIL's safety test predicts the new follower by the same model, so tight cut-ins (Waymo's 9.6 m
+  median) pass it.
 * **Desired speed** ``v0 = limit + 2.2 + 1.5 a + N(0, 3)`` m/s, within [limit - 8, limit + 10]: free-flow speeds
   are normal around about 5 mi/h (2.2 m/s) above the posted limit (HCM rule of thumb checked by Deardoff, Wiesner &
   Fazio 2011) with a spread of about 7 mi/h (FHWA *Speed Concepts Informational Guide*); faster for aggressive
@@ -25,10 +30,11 @@ style bins); the numbers and where they come from:
   data") spread over about these ranges.
 * **MOBIL** (Kesting, Treiber & Helbing 2007, "General lane-changing model MOBIL for car-following models"):
   politeness ``p = 0.3 - 0.15 a + N(0, 0.08)`` within [0, 1] (realistic p in (0, 0.5], 0 purely selfish); incentive
-  threshold ``1.0 exp(-0.5 a)`` m/s^2 times log-normal noise (sd 0.3), within [0.02, 1.5] (above the paper's 0.1-0.2:
+  threshold ``2.1 exp(-0.5 a)`` m/s^2 times log-normal noise (sd 0.3), within [0.02, 5] (above the paper's 0.1-0.2:
   the threshold calibrates the lane-change rate to the naturalistic 0.23 per vehicle-km of Lee, Olsen & Wierwille
-  2004, since MOBIL's incentive is the only discretionary trigger here; on 8 dense highway scenes, seed 0, a median
-  threshold of 0.6 gave 0.42 lane changes per vehicle-km, 1.0 gives 0.28); the braking the driver is willing to impose
+  2004, since MOBIL's incentive is the only discretionary trigger here, and the ACC model's safety test lets
+  nearly every wished-for change through; on 8 dense highway scenes, seed 0, a median threshold of 1.8 gave 0.31
+  lane changes per vehicle-km, 2.6 gave 0.17); the braking the driver is willing to impose
   on the new follower ``b_safe = 4 + 1.2 a + N(0, 0.4)`` within [1.5, 8] m/s^2 (the paper's 4 m/s^2, below the ~9
   m/s^2 physical limit). MOBIL here predicts every affected driver with that driver's own model, not with the deciding
   driver's parameters as highway-env does.
@@ -73,6 +79,7 @@ APPROACH_SD_S = 2.0
 APPROACH_SIGMA_LN = float(np.sqrt(np.log1p((APPROACH_SD_S / APPROACH_MEAN_S) ** 2)))
 IDM_DELTA = 4.0
 MAX_DECEL_MPS2 = 9.0  # physical braking limit (m/s^2)
+COOLNESS = 0.99  # the ACC model's weight of the constant-acceleration heuristic (Kesting, Treiber & Helbing 2010)
 
 #: Maneuver log outcome codes.
 COMMITTED, ABORTED = 1, 0
@@ -121,7 +128,7 @@ def trait_medians(z: np.ndarray | float, speed_limit: float = 30.0) -> dict[str,
         "comfort_accel": 1.4 * np.exp(0.2 * a),
         "comfort_decel": 2.0 * np.exp(0.2 * a),
         "politeness": np.clip(0.3 - 0.15 * a, 0.0, 1.0),
-        "lane_change_gain": 1.0 * np.exp(-0.5 * a),
+        "lane_change_gain": 2.1 * np.exp(-0.5 * a),
         "max_braking_imposed": 4.0 + 1.2 * a,
         "gap_front": 5.0 * np.exp(-0.4 * a),
         "gap_rear": 6.0 * np.exp(-0.45 * a),
@@ -150,7 +157,7 @@ def sample_driver(rng: np.random.Generator, mu: float, sigma: float, speed_limit
     acc = noisy("comfort_accel", 0.2, 0.6, 3.5)
     dec = noisy("comfort_decel", 0.2, 1.0, 4.5)
     polite = float(np.clip(m["politeness"] + rng.normal(0.0, 0.08), 0.0, 1.0))
-    gain = noisy("lane_change_gain", 0.3, 0.02, 1.5)
+    gain = noisy("lane_change_gain", 0.3, 0.02, 5.0)
     braking = float(np.clip(m["max_braking_imposed"] + rng.normal(0.0, 0.4), 1.5, 8.0))
     g_front = noisy("gap_front", 0.3, 1.0, 30.0)
     g_rear = noisy("gap_rear", 0.3, 1.0, 30.0)
@@ -189,6 +196,30 @@ def driver_table(drivers: list[DriverParams]) -> dict[str, np.ndarray]:
     rows = [asdict(d) for d in drivers]
     keys = list(rows[0]) if rows else [f for f in DriverParams.__dataclass_fields__]
     return {k: np.array([r[k] for r in rows], dtype=np.float64) for k in keys}
+
+
+def acc_blend(
+    iidm: float, speed: float, leader_speed: float, gap: float, leader_accel: float, accel: float, decel: float
+) -> float:
+    """The ACC model's acceleration (m/s^2) of Kesting, Treiber & Helbing (2010): the IIDM's ``iidm`` where it is
+    at least the constant-acceleration heuristic's (CAH), else ``(1 - c) iidm + c (cah + b tanh((iidm - cah) / b))``
+    with coolness ``c = COOLNESS``. The CAH is the acceleration that avoids a crash if the leader keeps its
+    acceleration ``min(leader_accel, accel)``; a follower therefore brakes about ``b`` (``decel``) rather than
+    the IIDM's emergency braking when a faster car cuts in close ahead.
+
+    Args:
+        speed, leader_speed: m/s; gap: bumper to bumper (m); leader_accel, accel (the driver's a), decel (b): m/s^2.
+    """
+    gap = max(gap, 0.1)
+    v, vl = max(speed, 0.0), max(leader_speed, 0.0)
+    al = min(leader_accel, accel)
+    if al < 0.0 and vl * (v - vl) <= -2.0 * gap * al:  # a braking leader stops before the gap closes
+        cah = v * v * al / (vl * vl - 2.0 * gap * al)
+    else:
+        cah = al - (max(v - vl, 0.0) ** 2) / (2.0 * gap)
+    if iidm >= cah:
+        return float(iidm)
+    return float((1.0 - COOLNESS) * iidm + COOLNESS * (cah + decel * np.tanh((iidm - cah) / decel)))
 
 
 def bumper_gap(rear: Vehicle, front: Vehicle) -> float:
@@ -255,11 +286,24 @@ class PopulationVehicle(IDMVehicle):
         return s_star + 0.5 * (ego_vehicle.LENGTH + front_vehicle.LENGTH)
 
     def acceleration(self, ego_vehicle: Vehicle, front_vehicle: Vehicle = None, rear_vehicle: Vehicle = None) -> float:
-        """IIDM acceleration (m/s^2) of ``ego_vehicle`` behind ``front_vehicle``, with that driver's own parameters;
-        highway-env's IDM with this vehicle's parameters for vehicles that are not population drivers."""
+        """Acceleration (m/s^2) of ``ego_vehicle`` behind ``front_vehicle`` by the ACC model (IIDM blended with the
+        constant-acceleration heuristic, module docstring) with that driver's own parameters; highway-env's IDM with
+        this vehicle's parameters for vehicles that are not population drivers."""
         d = getattr(ego_vehicle, "driver", None)
         if d is None or not isinstance(ego_vehicle, PopulationVehicle):
             return super().acceleration(ego_vehicle, front_vehicle, rear_vehicle)
+        iidm = self._iidm_acceleration(ego_vehicle, front_vehicle)
+        if not front_vehicle:
+            return iidm
+        gap = ego_vehicle.lane_distance_to(front_vehicle) - 0.5 * (ego_vehicle.LENGTH + front_vehicle.LENGTH)
+        leader_accel = float(getattr(front_vehicle, "action", {}).get("acceleration", 0.0))
+        return acc_blend(
+            iidm, ego_vehicle.speed, front_vehicle.speed, gap, leader_accel, d.comfort_accel, d.comfort_decel
+        )
+
+    def _iidm_acceleration(self, ego_vehicle: Vehicle, front_vehicle: Vehicle | None) -> float:
+        """IIDM acceleration (m/s^2) of the population driver ``ego_vehicle`` behind ``front_vehicle``."""
+        d = ego_vehicle.driver
         a, b = d.comfort_accel, d.comfort_decel
         v = max(ego_vehicle.speed, 0.0)
         v0 = max(ego_vehicle.target_speed, 0.1)

@@ -21,6 +21,7 @@ from generators.population import (
     STYLE_AGGRESSIVE,
     TRUCK_SHARE,
     PopulationVehicle,
+    acc_blend,
     driver_table,
     sample_driver,
     trait_medians,
@@ -188,3 +189,43 @@ def test_manifest_holds_maneuver_rates(tiny_dataset):
     for scenario, totals in man["by_scenario"].items():
         km = sum(b["vehicle_km"] for s in scenes if s["scenario"] == scenario for b in s["maneuvers"].values())
         assert totals["all"]["vehicle_km"] == pytest.approx(km, abs=1e-2)
+
+
+def test_acc_blend_brakes_comfortably_for_a_faster_cut_in_and_hard_for_a_stopped_car():
+    accel, decel = 1.4, 2.0
+    # an 8 m cut-in at 31 m/s in front of a 30 m/s follower: the IIDM alone would brake at its limit
+    iidm = -9.0
+    cut_in = acc_blend(iidm, 30.0, 31.0, 8.0, 0.0, accel, decel)
+    assert -decel - 0.2 < cut_in < -0.5 * decel
+    # a stopped car 40 m ahead of a 30 m/s follower: the heuristic itself asks v^2 / (2 s) = 11 m/s^2, so the
+    # IIDM's hard braking is kept
+    assert acc_blend(iidm, 30.0, 0.0, 40.0, 0.0, accel, decel) == iidm
+    # a slower or braking car cutting in asks for more braking than a faster one, never more than the IIDM's
+    slower = acc_blend(iidm, 30.0, 27.0, 8.0, 0.0, accel, decel)
+    braking = acc_blend(iidm, 30.0, 31.0, 8.0, -3.0, accel, decel)
+    assert iidm <= slower < cut_in and iidm <= braking < cut_in
+    # where the IIDM asks for more than the heuristic (normal following), it is used unchanged
+    assert acc_blend(0.3, 30.0, 30.0, 60.0, 0.0, accel, decel) == 0.3
+
+
+def test_mobil_safety_lets_a_faster_car_cut_in_close_ahead_of_a_follower():
+    from dataclasses import replace
+
+    from highway_env.road.road import RoadNetwork
+
+    from generators.synth import StraightRoad
+
+    net = RoadNetwork.straight_road_network(2, length=3000.0, speed_limit=30.0)
+    road = StraightRoad(network=net, np_random=np.random.RandomState(0), record_history=False)
+    base = replace(sample_driver(np.random.default_rng(4), 0.77, 0.295), truck=0.0, length=4.5, width=1.9)
+    placed = []
+    for lane_id, s, speed in ((1, 100.0, 30.0), (0, 112.0, 31.0)):  # follower in lane 1, changer 7.5 m ahead
+        lane = net.get_lane(("0", "1", lane_id))
+        v = PopulationVehicle(road, lane.position(s, 0.0), heading=0.0, speed=speed)
+        v.apply_driver(replace(base, time_headway=2.0, max_braking_imposed=4.0, gap_rear=5.0, gap_front=5.0))
+        road.vehicles.append(v)
+        placed.append(v)
+    follower, changer = placed
+    assert changer.lane_change_ok(("0", "1", 1), gain_threshold=-np.inf)
+    # the follower's own IIDM would have asked for emergency braking, which MOBIL's safety test rejects
+    assert follower._iidm_acceleration(follower, changer) < -4.0
