@@ -25,10 +25,12 @@ _jit = numba.njit(cache=True, fastmath=FASTMATH_FLAGS)
 #: The car-following kernel and its sampling grid, compiled from the source of
 #: :func:`generators.car_following.follow_leader` (one implementation of the law for inference) with the flags
 #: above, for the decoder below, whose numbers they keep. Not cached: numba's cache key ignores the fastmath flags,
-#: so a cached copy would be mistaken for the IEEE one. The decoder's own cache holds them compiled in, and numba
-#: invalidates it when this file changes, not when car_following.py does: after editing the law there, delete
-#: generators/__pycache__/cpu_kernels*.nbi (or touch this file).
-_jit_fast_uncached = numba.njit(cache=False, fastmath=FASTMATH_FLAGS)
+#: so a cached copy would be mistaken for the IEEE one. They are inlined into the decoder at numba's IR level: called
+#: as separate functions, the decoder compiled in a process gave other last bits than the same decoder loaded from
+#: numba's cache (a user's first process after an install differed from later ones). The decoder's own cache holds
+#: them, and numba invalidates it when this file changes, not when car_following.py does: after editing the law
+#: there, delete generators/__pycache__/cpu_kernels*.nbi (or touch this file).
+_jit_fast_uncached = numba.njit(cache=False, fastmath=FASTMATH_FLAGS, inline="always")
 _follow_leader = _jit_fast_uncached(follow_leader.py_func)
 _sample_times = _jit_fast_uncached(sample_times.py_func)
 _sample_position = _jit_fast_uncached(sample_position.py_func)
