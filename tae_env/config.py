@@ -34,6 +34,11 @@ DESIRED_SPEED_SCORES = ("encoded", "commanded")
 #: at its offset headway, so the traffic needs no warm-up to open or close its gaps; see
 #: :func:`tae_env.spawning.respace_to_commanded`).
 SPAWN_SPACINGS = ("prior", "commanded")
+#: Safety test of the lane changes the decision starts or continues (``lane_change_model="decision"``): "none", or
+#: "population", the test the synthetic population's drivers pass before every change (MOBIL's safety criterion with
+#: the ACC model and the smallest accepted gaps at the driver's score, :func:`tae_env.lane_changes.population_safe`);
+#: each change it stops counts in ``episode_metrics["decision_safety_rejections"]``.
+LANE_CHANGE_SAFETY = ("none", "population")
 #: Observation features the fast Kinematics builder supports.
 KINEMATIC_FEATURES = ("presence", "x", "y", "vx", "vy", "heading", "cos_h", "sin_h")
 
@@ -126,6 +131,7 @@ def default_config(scenario: str, version: str = "v0") -> dict[str, Any]:
         "lane_change_model": "gap_rule",  # who decides free TAE drivers' lane changes, see LANE_CHANGE_MODELS
         "desired_speed_score": "encoded",  # the score desired speeds are decoded with, see DESIRED_SPEED_SCORES
         "spawn_spacing": "prior",  # the headways vehicles start at, see SPAWN_SPACINGS
+        "lane_change_safety": "none",  # safety test of the decision's lane changes, see LANE_CHANGE_SAFETY
         "reaction_time_s": 0.0,  # s a TAE driver takes from a danger to emergency braking (0 = at once)
         "show_plans": False,  # draw the TAE plans in rgb_array frames
         "torch_threads": 1,  # torch/BLAS threads inside TAE inference only, restored after; None = process setting
@@ -326,6 +332,8 @@ def validate_config(config: Mapping[str, Any] | None, scenario: str, version: st
         raise _fail("desired_speed_score", cfg["desired_speed_score"], f"one of {list(DESIRED_SPEED_SCORES)}")
     if cfg["spawn_spacing"] not in SPAWN_SPACINGS:
         raise _fail("spawn_spacing", cfg["spawn_spacing"], f"one of {list(SPAWN_SPACINGS)}")
+    if cfg["lane_change_safety"] not in LANE_CHANGE_SAFETY:
+        raise _fail("lane_change_safety", cfg["lane_change_safety"], f"one of {list(LANE_CHANGE_SAFETY)}")
     threads = cfg["torch_threads"]
     if threads is not None:
         _number("torch_threads", threads, 1, 256, integer=True)

@@ -461,12 +461,15 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
     speed, kept for the episode, is decoded at reset with the score TAE encodes; ``"commanded"``: with the score its
     behavior program sets, so a swept driver also cruises as its offset score does), spawn_spacing (``"prior"``:
     vehicles start at the headways of their spawn draws; ``"commanded"``: at those their behavior programs command,
-    :func:`tae_env.spawning.respace_to_commanded`), reaction_time_s (0 s: a TAE driver
-    who needs emergency braking brakes that many seconds after the danger began; the danger ends when the braking needed
-    falls under half the 3 m/s^2 level), show_plans, torch_threads (torch and BLAS threads of TAE's inference, 1: set
-    for each inference call and restored after, so the process's settings stay as they were; None runs it with them),
-    inference_backend (``"cpu"``: TAE's compiled CPU twin; ``"torchscript"`` or ``"eager"``: the torch module; the same
-    plans to float32 rounding). Unknown keys and bad values raise ``ValueError``.
+    :func:`tae_env.spawning.respace_to_commanded`), lane_change_safety (``"none"``; ``"population"``: a change the
+    decision starts or continues must also pass the synthetic population's safety test at the driver's score,
+    :func:`tae_env.lane_changes.population_safe`; counted in ``decision_safety_rejections``), reaction_time_s (0 s:
+    a TAE driver who needs emergency braking brakes that many seconds after the danger began; the danger ends when
+    the braking needed falls under half the 3 m/s^2 level), show_plans, torch_threads (torch and BLAS threads of
+    TAE's inference, 1: set for each inference call and restored after, so the process's settings stay as they were;
+    None runs it with them), inference_backend (``"cpu"``: TAE's compiled CPU twin; ``"torchscript"`` or
+    ``"eager"``: the torch module; the same plans to float32 rounding). Unknown keys and bad values raise
+    ``ValueError``.
 
     Programs: ``sample`` draws each vehicle's aggressiveness from the prior and its intention from the training
     data's class frequencies (with ``shift`` s, the background draws come from N(-s, 1) instead of the prior

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from generators.lane_change_decision import DECISION_HORIZON_S, LANE_SEARCH_M, decision_features
+from generators.population import COOLNESS, trait_medians
 from tae_env import traffic
 from tae_env.scene import OBSTACLE, Scene
 from tae_env.traffic import IDM
@@ -55,6 +56,26 @@ def decision_windows(scene: Scene, rows: np.ndarray) -> dict[str, torch.Tensor]:
     }
 
 
+def population_safe(u: np.ndarray, feats: dict[str, np.ndarray], side: np.ndarray) -> np.ndarray:
+    """[N] whether a change of drivers with scores ``u`` [N] (prior sigmas; aggressiveness -u) into the lane on
+    ``side`` [N] (0 left, 1 right; gaps ``feats`` of :func:`decision_features`) passes the synthetic population's
+    safety test at the score's trait medians (:func:`generators.population.trait_medians`): bumper gaps of at
+    least ``gap_front`` to the new leader and ``gap_rear`` from the new follower, and a braking imposed on the new
+    follower of at most ``max_braking_imposed`` m/s^2. The imposed braking is the ACC model's where a cut-in is
+    too close for the IIDM: its constant-acceleration heuristic ``-max(dv, 0)^2 / (2 gap)`` (dv the follower's
+    closing speed, m/s) less ``COOLNESS`` times the follower's comfortable deceleration (at score 0). A side without
+    a neighbour imposes nothing."""
+    rows = np.arange(len(u))
+    traits = trait_medians(np.asarray(u, dtype=np.float64))
+    front, rear = feats["front"][rows, side], feats["rear"][rows, side]
+    closing = np.maximum(feats["rear_dv"][rows, side], 0.0)
+    comfort = float(trait_medians(0.0)["comfort_decel"])
+    imposed = -(closing**2) / (2.0 * np.maximum(rear, 0.1)) - COOLNESS * comfort
+    front_ok = np.isnan(front) | (front >= traits["gap_front"])
+    rear_ok = np.isnan(rear) | ((rear >= traits["gap_rear"]) & (imposed >= -traits["max_braking_imposed"]))
+    return front_ok & rear_ok
+
+
 def decision_lane_changes(scene: Scene, free: np.ndarray, rng: np.random.Generator) -> None:
     """Free rows start a lane change as TAE's lane-change decision says: it gives the probability of a change to
     each side within ``DECISION_HORIZON_S`` at the driver's score and the neighbouring lanes' gaps, so a row starts
@@ -69,6 +90,10 @@ def decision_lane_changes(scene: Scene, free: np.ndarray, rng: np.random.Generat
     left = draw < probs[:, 1] * scale
     right = ~left & (draw < (probs[:, 1] + probs[:, 2]) * scale)
     go = left | right
+    if go.any() and scene.config["lane_change_safety"] == "population":
+        safe = population_safe(d.u_fixed[free], feats, np.where(left, 0, 1))
+        scene.metrics.decision_safety_rejections += int((go & ~safe).sum())
+        go &= safe
     if go.any():
         rows = free[go]
         d.intention[rows] = np.where(left[go], 1, 2)
@@ -107,6 +132,10 @@ def decision_gap_acceptance(scene: Scene, rows: np.ndarray, rng: np.random.Gener
     feats = decision_features(decision_windows(scene, check))
     side = np.where(d.intention_dir_y[check] < 0, 0, 1)  # left, right
     accepted = (decision.gap_scores(d.u_fixed[check], feats, side) >= d.critical_z[check]).all(1)
+    if scene.config["lane_change_safety"] == "population":
+        safe = population_safe(d.u_fixed[check], feats, side)
+        scene.metrics.decision_safety_rejections += int((accepted & ~safe).sum())
+        accepted &= safe
     d.lane_change_active[pending[accepted[: len(pending)]]] = True
     give_up = under_way[~accepted[len(pending) :]]
     if len(give_up):

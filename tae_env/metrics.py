@@ -108,6 +108,7 @@ class EpisodeMetrics:
         self.lane_changes_done = 0
         self.decision_lane_changes = 0
         self.decision_aborts = 0
+        self.decision_safety_rejections = 0  # lane changes the decision wanted that the safety test stopped
         self.headway_counts = np.zeros(len(HEADWAY_BINS_S) - 1, dtype=np.int64)
         self.headway_counts_after_warm_up = np.zeros(len(HEADWAY_BINS_S) - 1, dtype=np.int64)
         self.headway_sum = 0.0
@@ -176,6 +177,7 @@ class EpisodeMetrics:
             "lane_changes_done": self.lane_changes_done,
             "decision_lane_changes": self.decision_lane_changes,
             "decision_aborts": self.decision_aborts,
+            "decision_safety_rejections": self.decision_safety_rejections,
             "tae_vehicle_km": self.tae_distance_m / 1000.0,
             "tae_slow_share": self.tae_slow_steps / max(self.tae_designated_steps, 1),
             "tae_mean_speed_by_second": [total / n if n else float("nan") for total, n in self.tae_speed_by_second],

@@ -124,12 +124,15 @@ def _checkpoint_with(decision: LaneChangeDecision, path) -> str:
     return str(path)
 
 
-def _decision_episode(checkpoint: str, steps: int, seed: int = 0, behavior: dict | None = None) -> dict:
+def _decision_episode(
+    checkpoint: str, steps: int, seed: int = 0, behavior: dict | None = None, safety: str = "none"
+) -> dict:
     import gymnasium as gym
 
     import tae_env  # noqa: F401 (registers the envs)
 
     config = {"checkpoint": checkpoint, "lane_change_model": "decision", "vehicles_count": 20, "duration": 40.0}
+    config["lane_change_safety"] = safety
     if behavior is not None:
         config["behavior"] = behavior
     env = gym.make("TAE-Stress-v0", config=config)
@@ -207,3 +210,32 @@ def test_commanded_lane_changes_wait_for_the_decisions_critical_gaps(tmp_path):
     )
     assert usual["decision_lane_changes"] == 0 and usual["lane_changes_done"] >= 3
     assert blocked["lane_changes_done"] == 0
+
+
+def test_population_safety_test_rejects_close_or_fast_closing_followers_and_relaxes_with_aggressiveness():
+    from tae_env.lane_changes import population_safe
+
+    def feats(front, rear, rear_dv):
+        one = lambda v: np.array([[v, np.nan]])  # noqa: E731 - left side only
+        return {"front": one(front), "rear": one(rear), "rear_dv": one(rear_dv), "front_dv": one(0.0)}
+
+    side = np.array([0])
+    calm, bold = np.array([0.0]), np.array([-2.0])  # scores u: aggressiveness 0 and +2
+    assert population_safe(calm, feats(30.0, 20.0, 0.0), side).all()
+    assert population_safe(calm, feats(np.nan, np.nan, 0.0), side).all()  # an empty lane imposes nothing
+    assert not population_safe(calm, feats(30.0, 3.0, 0.0), side).any()  # under gap_rear = 6 m at score 0
+    assert population_safe(bold, feats(30.0, 3.0, 0.0), side).all()  # 6 exp(-0.9) = 2.4 m at +2
+    assert not population_safe(calm, feats(2.0, 20.0, 0.0), side).any()  # under gap_front = 5 m
+    # a follower closing at 12 m/s on a 20 m gap would brake 3.6 + 2 m/s^2: more than the 4 m/s^2 at score 0
+    assert not population_safe(calm, feats(30.0, 20.0, 12.0), side).any()
+    assert population_safe(bold, feats(30.0, 20.0, 12.0), side).all()  # 6.4 m/s^2 at +2
+
+
+def test_population_safety_counts_the_changes_it_stops(tmp_path):
+    eager = {**TRUE.to_dict(), "b_left": 8.0, "b_right": 8.0, "c_f0": -3.0, "c_r0": -3.0}
+    keen = _checkpoint_with(LaneChangeDecision.from_dict(eager), tmp_path / "keen.safetensors")
+    free = _decision_episode(keen, steps=4)
+    safe = _decision_episode(keen, steps=4, safety="population")
+    assert free["decision_safety_rejections"] == 0
+    assert safe["decision_safety_rejections"] > 0
+    assert safe["decision_lane_changes"] < free["decision_lane_changes"]
