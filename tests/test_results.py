@@ -35,7 +35,8 @@ def test_every_result_names_its_command_version_checkpoint_machine_and_date(path
         assert set(FACTS) <= set(facts) and set(facts["basis"]) >= set(FACTS)
     assert facts["command"] and re.match(r"\d{4}-\d\d-\d\d", facts["date"])
     assert facts["package_version"] or facts.get("package_version_at_commit")
-    assert facts["checkpoint_sha256"] in bundled_checkpoint_shas().values(), (
+    without_tae = facts["checkpoint_sha256"] is None and "no TAE checkpoint" in facts["basis"]["checkpoint_sha256"]
+    assert without_tae or facts["checkpoint_sha256"] in bundled_checkpoint_shas().values(), (
         f"{path.name} was made with another checkpoint than the bundled ones; rerun it or remove it"
     )
 
