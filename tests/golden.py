@@ -12,9 +12,8 @@ Floats are hashed exactly (``float.hex``), arrays by dtype, shape and bytes. Exa
 platform they were written on (another CPU instruction set or numeric package version moves the last bits of
 float32 inference), so ``tests/golden/platform.json`` records it (:func:`platform_fingerprint`) and the float cases
 are skipped, saying so, elsewhere: on a new machine, write every case on the commit before a change, then compare.
-The ``cpu`` backend's numba kernels give other last bits when compiled in the running process (a fresh clone's
-first run, as in CI) than when loaded from numba's cache: the goldens are written from a fresh clone, so on a warm
-checkout delete ``generators/__pycache__/cpu_kernels*.nb*`` before comparing.
+The ``cpu`` backend's numba kernels give the same bits compiled in the running process (a fresh clone's first run,
+as in CI) and loaded from numba's cache (``generators.cpu_kernels`` inlines the decoder's callees for that).
 """
 
 from __future__ import annotations
