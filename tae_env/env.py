@@ -499,6 +499,9 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
       current checkpoint ships; results of an earlier package are rerun with its checkpoint from git history, e.g.
       ``git show a90defe:generators/data/tae_0.2.0.safetensors > tae_0.2.0.safetensors`` (or ``tae_0.1.0``) and
       ``config={"checkpoint": "tae_0.2.0.safetensors"}`` (see benchmarks/README.md, "Checkpoints").
+      Within v0 and v1: ``episode_metrics`` gained ``decision_safety_rejections`` (the new key
+      ``lane_change_safety``, default ``"none"``), and the ``cpu`` backend's decoder inlines its car-following
+      callees, which moved its results in the last bits only (episode rewards within 2e-13).
     """
 
     SCENARIO = "highway"
