@@ -292,17 +292,18 @@ class PopulationVehicle(IDMVehicle):
         d = getattr(ego_vehicle, "driver", None)
         if d is None or not isinstance(ego_vehicle, PopulationVehicle):
             return super().acceleration(ego_vehicle, front_vehicle, rear_vehicle)
-        iidm = self._iidm_acceleration(ego_vehicle, front_vehicle)
         if not front_vehicle:
-            return iidm
-        gap = ego_vehicle.lane_distance_to(front_vehicle) - 0.5 * (ego_vehicle.LENGTH + front_vehicle.LENGTH)
+            return self._iidm_acceleration(ego_vehicle, None, 0.0)
+        gap = bumper_gap(ego_vehicle, front_vehicle)
+        iidm = self._iidm_acceleration(ego_vehicle, front_vehicle, gap)
         leader_accel = float(getattr(front_vehicle, "action", {}).get("acceleration", 0.0))
         return acc_blend(
             iidm, ego_vehicle.speed, front_vehicle.speed, gap, leader_accel, d.comfort_accel, d.comfort_decel
         )
 
-    def _iidm_acceleration(self, ego_vehicle: Vehicle, front_vehicle: Vehicle | None) -> float:
-        """IIDM acceleration (m/s^2) of the population driver ``ego_vehicle`` behind ``front_vehicle``."""
+    def _iidm_acceleration(self, ego_vehicle: Vehicle, front_vehicle: Vehicle | None, gap: float) -> float:
+        """IIDM acceleration (m/s^2) of the population driver ``ego_vehicle`` behind ``front_vehicle`` at bumper gap
+        ``gap`` (m; unused without a front vehicle)."""
         d = ego_vehicle.driver
         a, b = d.comfort_accel, d.comfort_decel
         v = max(ego_vehicle.speed, 0.0)
@@ -313,9 +314,8 @@ class PopulationVehicle(IDMVehicle):
             free = -b * (1.0 - (v0 / v) ** (a * IDM_DELTA / b))
         if not front_vehicle:
             return float(free)
-        dist = ego_vehicle.lane_distance_to(front_vehicle) - 0.5 * (ego_vehicle.LENGTH + front_vehicle.LENGTH)
         want = self.desired_gap(ego_vehicle, front_vehicle) - 0.5 * (ego_vehicle.LENGTH + front_vehicle.LENGTH)
-        ratio = want / max(dist, 0.1)
+        ratio = want / max(gap, 0.1)
         if v <= v0:
             if ratio >= 1.0:
                 return float(a * (1.0 - ratio**2))

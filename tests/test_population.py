@@ -22,6 +22,7 @@ from generators.population import (
     TRUCK_SHARE,
     PopulationVehicle,
     acc_blend,
+    bumper_gap,
     driver_table,
     sample_driver,
     trait_medians,
@@ -228,4 +229,4 @@ def test_mobil_safety_lets_a_faster_car_cut_in_close_ahead_of_a_follower():
     follower, changer = placed
     assert changer.lane_change_ok(("0", "1", 1), gain_threshold=-np.inf)
     # the follower's own IIDM would have asked for emergency braking, which MOBIL's safety test rejects
-    assert follower._iidm_acceleration(follower, changer) < -4.0
+    assert follower._iidm_acceleration(follower, changer, bumper_gap(follower, changer)) < -4.0

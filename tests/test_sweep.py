@@ -33,9 +33,8 @@ def _comparable(result: dict) -> dict:
 
 
 def assert_same_records(actual, expected, path: str = "") -> None:
-    """Equal structure, strings, booleans and integers; floats equal to 1e-6 relative. Episodes run in another
-    process may differ in the last bits: numba's ``cpu`` kernels compiled in a process differ there from those
-    loaded from its cache."""
+    """Equal structure, strings, booleans and integers; floats equal to 1e-6 relative, so that episodes run in
+    other processes (a resumed run, Ray workers) are compared by what they mean, not by their last bits."""
     if isinstance(expected, dict):
         assert isinstance(actual, dict) and set(actual) == set(expected), f"{path}: keys differ"
         for k in expected:
