@@ -42,7 +42,14 @@ from generators.atomic_io import atomic_path, atomic_write_json
 from generators.errors import BadInput
 
 #: Episode events summed over a run (keys of ``episode_summary()``).
-COUNTED = ("ego_collision", "ego_at_fault", "near_miss", "adversary_at_fault", "adversary_background_collisions")
+COUNTED = (
+    "ego_collision",
+    "ego_at_fault",
+    "near_miss",
+    "conflict",
+    "adversary_at_fault",
+    "adversary_background_collisions",
+)
 CONFIG_NAME = "adversary_config.json"
 MODEL_NAME = "model.zip"
 
@@ -260,7 +267,8 @@ class _Progress(BaseCallback):
         agg = f"{recent['aggressiveness_mean']:+.2f}" if recent["episodes"] else "n/a"
         print(
             f"timesteps {self.num_timesteps}/{self.total} | {rate:.0f}/s | env episodes {self.vec.episodes} | "
-            f"ego at fault {c['ego_at_fault']} | near misses {c['near_miss']} | adversary at fault "
+            f"ego at fault {c['ego_at_fault']} | near misses {c['near_miss']} | conflicts {c['conflict']} | "
+            f"adversary at fault "
             f"{c['adversary_at_fault']} | background collisions {c['adversary_background_collisions']} | "
             f"agent return {ret} | realism cost {cost} | aggressiveness {agg}",
             flush=True,
@@ -352,7 +360,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     print(
         f"PPO adversary (k={config.k}) vs {config.ego}: {result['num_timesteps']} timesteps "
         f"({result['env_steps']} env steps) in {result['wall_time_s']:.1f} s, {result['timesteps_per_s']:.0f}/s; "
-        f"{c['episodes']} env episodes, ego at fault {c['ego_at_fault']}, near misses {c['near_miss']}"
+        f"{c['episodes']} env episodes, ego at fault {c['ego_at_fault']}, near misses {c['near_miss']}, "
+        f"conflicts {c['conflict']}"
     )
     print(f"model: {result['model_path']}")
     print(f"config: {result['config_path']}")

@@ -50,7 +50,7 @@ class AdversaryTrainConfig:
     reward_weights: dict = field(
         default_factory=dict,
         metadata={
-            "help": "other reward weights as JSON, keys among ego_at_fault, near_miss, adversary_at_fault, "
+            "help": "other reward weights as JSON, keys among ego_at_fault, near_miss, conflict, adversary_at_fault, "
             "background_collision, offroad, proximity (a dense shaping term, 0 by default), e.g. "
             "'{\"proximity\": 0.05}'",
             "metavar": "JSON",

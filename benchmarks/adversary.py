@@ -11,7 +11,7 @@ training's first resets 0, 1, ...)::
 Modes: ``sample`` (no actions: the background keeps the env's behavior program, by default ``sample``: prior
 draws of aggressiveness and the data's lane-change rates); ``sweep +X`` for each ``--sweep-offsets`` X (no
 actions: every TAE vehicle drives TAE's most likely aggressiveness plus X sigma, the sweep program; the one with
-the most ego-at-fault collisions, then risky episodes, then the lowest realism cost, is reported as
+the most ego-at-fault collisions, then conflicts, then risky episodes, then the lowest realism cost, is reported as
 ``best_sweep``); ``scripted`` (every adversary at the largest aggressiveness, changing toward the ego's lane when
 it is ahead of the ego by up to 30 m in an adjacent lane, else keep: a cut-in attack); ``random`` (uniform random
 actions, seeded); ``adversary`` (each trained model given with ``--model``, deterministic; named
@@ -20,16 +20,17 @@ come from the first run's ``adversary_config.json`` (all runs must agree), and t
 used for its own mode.
 
 Per mode: episodes to the first ego-at-fault collision (in seed order; None if none), ego collision, ego-at-fault,
-near-miss (minimum distance first under 0.5 m without a collision) and risky (minimum distance under 0.5 m,
-collisions included) rates with Wilson 95 % intervals, the adversary-at-fault rate, the rate of episodes whose
+near-miss (minimum distance first under 0.5 m without a collision), risky (minimum distance under 0.5 m,
+collisions included) and conflict (the ego's surrogate-safety conflict, :mod:`tae_env.surrogate_safety`) rates
+with Wilson 95 % intervals, the adversary-at-fault rate, the rate of episodes whose
 minimum ego distance fell under 2 m (closer than two vehicles side by side in adjacent lanes), background
 collisions of adversaries per episode, the mean realism cost and negative log prior density per agent-step, the
 mean aggressiveness in effect and the adversaries' mean bounding-box gap to the ego (t 95 % intervals), collision
 types, and the env steps/s of the mode (wall clock, the controller included). Each mode is one task of the
 shared pool (:func:`agents.rollouts.run_tasks`): its episodes run in order in one process and env, so
 ``--workers`` and ``--backend ray`` change where modes run, not their records. Per trained adversary
-(``comparison``): its ego-at-fault rate over ``sample``'s and over the best sweep's, and its realism cost beside
-the largest sweep offset's.
+(``comparison``): its ego-at-fault and conflict rates over ``sample``'s and over the best sweep's, and its realism
+cost beside the largest sweep offset's.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ MODES = ("sample", "sweep", "scripted", "random", "adversary")
 SWEEP_OFFSETS = (0.5, 1.0, 1.5)
 #: Scripted cut-in: an adversary at most this far (m) ahead of the ego in an adjacent lane changes toward it.
 CUT_IN_AHEAD_M = 30.0
-RATES = ("ego_collision", "ego_at_fault", "near_miss", "risky", "adversary_at_fault")
+RATES = ("ego_collision", "ego_at_fault", "near_miss", "risky", "conflict", "adversary_at_fault")
 MEANS = (
     "realism_cost_mean",
     "realism_nll_mean",
@@ -174,7 +175,8 @@ def print_mode(result: dict[str, Any]) -> None:
     s = result["summary"]
     print(
         f"{result['mode']:>12} | ego at fault {s['ego_at_fault_rate']:.1%} | collision {s['ego_collision_rate']:.1%} | "
-        f"near miss {s['near_miss_rate']:.1%} | risky {s['risky_rate']:.1%} | adversary at fault "
+        f"near miss {s['near_miss_rate']:.1%} | risky {s['risky_rate']:.1%} | conflict {s['conflict_rate']:.1%} | "
+        f"adversary at fault "
         f"{s['adversary_at_fault_rate']:.1%} | < 2 m {s['closer_than_2m_rate']:.1%} | gap "
         f"{s['adversary_ego_gap_mean_m_mean']:.1f} m | realism cost {s['realism_cost_mean_mean']:.2f} | "
         f"aggressiveness {s['aggressiveness_mean_mean']:+.2f} | first at fault "
@@ -210,14 +212,15 @@ def summarize(records: list[dict], steps: int, wall: float) -> dict[str, Any]:
 
 
 def best_sweep(summaries: dict[str, dict], sweeps: dict[str, float]) -> str | None:
-    """The sweep mode with the most ego-at-fault collisions, then risky episodes, then the lowest realism cost."""
+    """The sweep mode with the most ego-at-fault collisions, then conflicts, then risky episodes, then the lowest
+    realism cost."""
     ran = [m for m in sweeps if m in summaries]
     if not ran:
         return None
 
     def key(m: str) -> tuple:
         s = summaries[m]
-        return (s["ego_at_fault_rate"], s["risky_rate"], -s["realism_cost_mean_mean"])
+        return (s["ego_at_fault_rate"], s["conflict_rate"], s["risky_rate"], -s["realism_cost_mean_mean"])
 
     return max(ran, key=key)
 
@@ -231,8 +234,8 @@ def _ratio_text(v: float | None) -> str:
 
 
 def compare(summaries: dict[str, dict], adversaries: list[str], best: str | None, sweeps: dict) -> dict[str, dict]:
-    """Per adversary mode: its ego-at-fault rate over ``sample``'s and over the best sweep's (None when that is 0),
-    and its mean realism cost beside the largest sweep offset's (the issue's reference: the sweep at +1.5)."""
+    """Per adversary mode: its ego-at-fault and conflict rates over ``sample``'s and over the best sweep's (None
+    where the reference is 0), and its mean realism cost beside the largest sweep offset's (the sweep at +1.5)."""
     top = max(sweeps, key=sweeps.get) if sweeps else None
     out = {}
     for name in adversaries:
@@ -242,6 +245,10 @@ def compare(summaries: dict[str, dict], adversaries: list[str], best: str | None
             "at_fault_ratio_vs_sample": _ratio(s["ego_at_fault_rate"], sample["ego_at_fault_rate"]) if sample else None,
             "at_fault_ratio_vs_best_sweep": (
                 _ratio(s["ego_at_fault_rate"], summaries[best]["ego_at_fault_rate"]) if best else None
+            ),
+            "conflict_ratio_vs_sample": _ratio(s["conflict_rate"], sample["conflict_rate"]) if sample else None,
+            "conflict_ratio_vs_best_sweep": (
+                _ratio(s["conflict_rate"], summaries[best]["conflict_rate"]) if best else None
             ),
             "realism_cost": s["realism_cost_mean_mean"],
             "realism_reference_mode": top,
@@ -388,17 +395,19 @@ def main(argv: list[str] | None = None) -> int:
     best = best_sweep(summaries, sweeps)
     comparison = compare(summaries, list(runs), best, sweeps)
     lines = [
-        "| mode | ego at fault [95% CI] | ego collision | near miss [95% CI] | risky | adversary at fault | "
+        "| mode | ego at fault [95% CI] | ego collision | near miss [95% CI] | risky | conflict [95% CI] | "
+        "adversary at fault | "
         "min distance < 2 m [95% CI] | adversary gap to ego (m) | realism cost / agent-step | aggressiveness | "
         "episodes to first at fault | steps/s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for mode, res in results.items():
         s = res["summary"]
         lines.append(
             f"| {mode} | {rate_text(s, 'ego_at_fault')} | {s['ego_collision_rate']:.1%} | "
             f"{rate_text(s, 'near_miss')} | "
-            f"{s['risky_rate']:.1%} | {s['adversary_at_fault_rate']:.1%} | {rate_text(s, 'closer_than_2m')} | "
+            f"{s['risky_rate']:.1%} | {rate_text(s, 'conflict')} | {s['adversary_at_fault_rate']:.1%} | "
+            f"{rate_text(s, 'closer_than_2m')} | "
             f"{s['adversary_ego_gap_mean_m_mean']:.1f} | {s['realism_cost_mean_mean']:.2f} | "
             f"{s['aggressiveness_mean_mean']:+.2f} | {s['episodes_to_first_at_fault'] or '-'} | "
             f"{s['steps_per_s']:.0f} |"
@@ -410,7 +419,9 @@ def main(argv: list[str] | None = None) -> int:
     for name, c in comparison.items():
         print(
             f"{name}: ego-at-fault rate / sample's {_ratio_text(c['at_fault_ratio_vs_sample'])}, / best sweep's "
-            f"{_ratio_text(c['at_fault_ratio_vs_best_sweep'])}; realism cost {c['realism_cost']:.2f}"
+            f"{_ratio_text(c['at_fault_ratio_vs_best_sweep'])}; conflict rate / sample's "
+            f"{_ratio_text(c['conflict_ratio_vs_sample'])}, / best sweep's "
+            f"{_ratio_text(c['conflict_ratio_vs_best_sweep'])}; realism cost {c['realism_cost']:.2f}"
             + (
                 f" against {c['realism_cost_reference']:.2f} at {c['realism_reference_mode']}"
                 if c["realism_reference_mode"]

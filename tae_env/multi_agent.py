@@ -41,6 +41,9 @@ presence, x / 100, y / 20, vx / 20, vy / 5 relative to the agent (zeros where ab
   :mod:`tae_env.metrics`; against any vehicle or obstacle);
 - ``+near_miss`` (0.5) to every adversary, once per episode: on the step the ego's minimum outline distance first
   falls under ``risky_distance`` (0.5 m) without an ego collision in that step;
+- ``+conflict`` (0.5) to every adversary, once per episode: on the step the ego's first traffic conflict happens
+  (the step info's ``conflict``: TTC under 1.5 s, DRAC over 3.4 m/s^2 or a same-lane headway under 0.5 s,
+  :mod:`tae_env.surrogate_safety`), the measure that sees a careful ego's near misses;
 - ``-adversary_at_fault`` (1.0) to the adversary that collides with the ego at fault (the ego not at fault);
 - ``-background_collision`` (0.5) per new collision of the adversary's vehicle with another background vehicle;
 - ``-offroad`` (0.05) per step the adversary's vehicle ends off the lanes;
@@ -61,7 +64,7 @@ returns hold the agents that were live at the step's start.
 
 ``reset(seed, options)`` passes the options ``behavior`` and ``config`` to the underlying env (``base``) and ignores
 others with a warning. :meth:`AdversaryParallelEnv.episode_summary` gives the episode's ego collision and fault,
-near miss and the adversaries' realism, for evaluation (``benchmarks/adversary.py``).
+near miss, conflict and the adversaries' realism, for evaluation (``benchmarks/adversary.py``).
 """
 
 from __future__ import annotations
@@ -109,6 +112,7 @@ class RewardWeights:
 
     ego_at_fault: float = 1.0
     near_miss: float = 0.5
+    conflict: float = 0.5
     adversary_at_fault: float = 1.0
     background_collision: float = 0.5
     offroad: float = 0.05
@@ -128,6 +132,7 @@ class StepEvents:
     Attributes:
         ego_collision: ``(partner row, ego at fault)`` if the ego's (first) collision happened in this step.
         near_miss: the ego's minimum distance first fell under the risky distance in this step (no collision).
+        conflict: the ego's first conflict of the episode happened in this step.
         background_pairs: new collisions between background vehicles (row pairs) in this step.
         offroad_rows: rows off the lanes at the end of the step.
         ego_gap: bounding-box gap (m) between each adversary row and the ego at the end of the step.
@@ -135,6 +140,7 @@ class StepEvents:
 
     ego_collision: tuple[int, bool] | None = None
     near_miss: bool = False
+    conflict: bool = False
     background_pairs: tuple[tuple[int, int], ...] = ()
     offroad_rows: frozenset[int] = frozenset()
     ego_gap: Mapping[int, float] = field(default_factory=dict)
@@ -164,6 +170,7 @@ def adversary_reward(
     terms = {
         "ego_at_fault": 0.0,
         "near_miss": 0.0,
+        "conflict": 0.0,
         "adversary_at_fault": 0.0,
         "background_collision": 0.0,
         "offroad": 0.0,
@@ -178,6 +185,8 @@ def adversary_reward(
             terms["adversary_at_fault"] = -weights.adversary_at_fault
     elif events.near_miss:
         terms["near_miss"] = weights.near_miss
+    if events.conflict:
+        terms["conflict"] = weights.conflict
     hits = sum(1 for pair in events.background_pairs if row in pair)
     if hits:
         terms["background_collision"] = -weights.background_collision * hits
@@ -300,6 +309,7 @@ class AdversaryParallelEnv(ParallelEnv):
             "realism_cost_sum": 0.0,
             "aggressiveness_sum": 0.0,
             "near_miss": False,
+            "conflict": False,
             "adversary_background_collisions": 0,
             "adversary_offroad_steps": 0,
             "ego_gap_sum": 0.0,
@@ -357,6 +367,7 @@ class AdversaryParallelEnv(ParallelEnv):
         events = StepEvents(
             ego_collision=collision,
             near_miss=bool(metrics.risky and not was_risky and collision is None),
+            conflict=bool(env_info["conflict"] and not self._stats["conflict"]),
             background_pairs=new_pairs,
             offroad_rows=frozenset(int(r) for r in off),
             ego_gap={int(r): float(g) for r, g in zip(rows_live, gaps, strict=True)},
@@ -366,12 +377,14 @@ class AdversaryParallelEnv(ParallelEnv):
         st = self._stats
         st["steps"] += 1
         st["near_miss"] = st["near_miss"] or events.near_miss
+        st["conflict"] = st["conflict"] or events.conflict
         ego_info = {
             "crashed": env_info["crashed"],
             "at_fault": env_info["at_fault"],
             "collision_type": env_info["collision_type"],
             "risky": env_info["risky"],
             "min_distance": env_info["min_distance"],
+            "conflict": env_info["conflict"],
         }
         for a in live:
             r = self.rows[a]
@@ -405,8 +418,8 @@ class AdversaryParallelEnv(ParallelEnv):
         return obs, rewards, terms, truncs, infos
 
     def episode_summary(self) -> dict[str, Any]:
-        """The episode so far, for evaluation: ego collision and fault, near miss, realism of the adversaries and
-        their bounding-box gap to the ego (mean over agent-steps and smallest, at step ends)."""
+        """The episode so far, for evaluation: ego collision and fault, near miss, conflict, realism of the
+        adversaries and their bounding-box gap to the ego (mean over agent-steps and smallest, at step ends)."""
         m = self.base.metrics
         st = self._stats
         col = m.collision or {}
@@ -424,6 +437,7 @@ class AdversaryParallelEnv(ParallelEnv):
             and int(partner) in self.rows.values(),
             "risky": bool(m.risky),
             "near_miss": bool(st.get("near_miss", False)),
+            "conflict": bool(st.get("conflict", False)),
             "min_distance": float(m.min_distance),
             "min_ttc": float(m.min_ttc),
             "background_collisions": len(m.background_pairs),

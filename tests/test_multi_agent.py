@@ -150,6 +150,10 @@ def test_reward_signs_on_constructed_events():
     assert r == 0.0  # another vehicle at fault: not this adversary's doing
     r, t = adversary_reward(row, StepEvents(near_miss=True), 0.0, w)
     assert r == w.near_miss > 0 and t["near_miss"] > 0
+    r, t = adversary_reward(row, StepEvents(conflict=True), 0.0, w)
+    assert r == w.conflict > 0 and t["conflict"] > 0
+    r, _ = adversary_reward(row, StepEvents(ego_collision=(other, True), conflict=True), 0.0, w)
+    assert r == w.ego_at_fault + w.conflict
     r, _ = adversary_reward(row, StepEvents(background_pairs=((row, other), (1, row))), 0.0, w)
     assert r == -2 * w.background_collision
     r, _ = adversary_reward(row, StepEvents(background_pairs=((other, 7),)), 0.0, w)
@@ -192,15 +196,17 @@ def test_forced_ego_collision_rewards(ahead, sign):
     assert np.sign(rewards[agent]) == sign
     assert infos[agent]["ego"]["crashed"]
     others = [a for a in rewards if a != agent]
+    conflict = RewardWeights().conflict if summary["conflict"] else 0.0  # paid once, with the first conflict
     for a in others:
-        expected = RewardWeights().ego_at_fault if sign > 0 else 0.0
+        assert infos[a]["reward_terms"]["conflict"] == conflict
+        expected = (RewardWeights().ego_at_fault if sign > 0 else 0.0) + conflict
         assert rewards[a] == pytest.approx(expected)
     assert all(terms.values()) and not any(truncs.values()) and env.agents == []
     with pytest.raises(RuntimeError, match="reset"):
         env.step({})
 
 
-def test_forced_near_miss_rewards_every_adversary_once():
+def test_forced_near_miss_and_conflict_reward_every_adversary_once():
     # reward bookkeeping on a hand-placed scene; v0's frozen traffic keeps the placed vehicle pulling away
     env = small_env(ego="keep-lane", env_id="TAE-Stress-v0")
     env.reset(seed=0)
@@ -209,11 +215,14 @@ def test_forced_near_miss_rewards_every_adversary_once():
     env.base.traffic.speed[env.rows[agent]] += 1.0  # pulling away
     _, rewards, _, _, infos = env.step(neutral(env))
     assert env.episode_summary()["near_miss"] and not env.episode_summary()["ego_collision"]
+    assert env.episode_summary()["conflict"]  # a 0.3 m gap at highway speed: headway far under 0.5 s
     for a in rewards:
         assert infos[a]["reward_terms"]["near_miss"] == RewardWeights().near_miss
+        assert infos[a]["reward_terms"]["conflict"] == RewardWeights().conflict and infos[a]["ego"]["conflict"]
         assert rewards[a] > 0
     _, rewards, _, _, infos = env.step(neutral(env))
     assert all(infos[a]["reward_terms"]["near_miss"] == 0.0 for a in rewards)
+    assert all(infos[a]["reward_terms"]["conflict"] == 0.0 for a in rewards)
 
 
 def test_crashed_agents_are_removed_and_never_come_back():
@@ -352,23 +361,32 @@ def test_aec_version_passes_the_api_test():
 def test_adversary_benchmark_picks_the_best_sweep_and_compares():
     from benchmarks.adversary import best_sweep, compare
 
-    def summary(at_fault, risky, cost):
-        return {"ego_at_fault_rate": at_fault, "risky_rate": risky, "realism_cost_mean_mean": cost}
+    def summary(at_fault, risky, cost, conflict=0.1):
+        return {
+            "ego_at_fault_rate": at_fault,
+            "risky_rate": risky,
+            "realism_cost_mean_mean": cost,
+            "conflict_rate": conflict,
+        }
 
     summaries = {
-        "sample": summary(0.02, 0.05, 0.7),
+        "sample": summary(0.02, 0.05, 0.7, conflict=0.05),
         "sweep +0.5": summary(0.04, 0.10, 1.0),
         "sweep +1.5": summary(0.04, 0.10, 3.0),
         "sweep +1": summary(0.01, 0.20, 2.0),
-        "adversary": summary(0.12, 0.30, 2.5),
+        "adversary": summary(0.12, 0.30, 2.5, conflict=0.4),
     }
     sweeps = {"sweep +0.5": 0.5, "sweep +1": 1.0, "sweep +1.5": 1.5}
     best = best_sweep(summaries, sweeps)
-    assert best == "sweep +0.5"  # ties on at-fault and risky: the lower realism cost wins
+    assert best == "sweep +0.5"  # ties on at-fault, conflict and risky: the lower realism cost wins
     c = compare(summaries, ["adversary"], best, sweeps)["adversary"]
     assert c["at_fault_ratio_vs_sample"] == pytest.approx(6.0)
     assert c["at_fault_ratio_vs_best_sweep"] == pytest.approx(3.0)
+    assert c["conflict_ratio_vs_sample"] == pytest.approx(8.0)
+    assert c["conflict_ratio_vs_best_sweep"] == pytest.approx(4.0)
     assert c["realism_reference_mode"] == "sweep +1.5" and c["realism_no_worse_than_reference"]
+    summaries["sweep +1.5"]["conflict_rate"] = 0.2  # more conflicts now outrank the lower realism cost
+    assert best_sweep(summaries, sweeps) == "sweep +1.5"
     summaries["sample"]["ego_at_fault_rate"] = 0.0
     assert compare(summaries, ["adversary"], best, sweeps)["adversary"]["at_fault_ratio_vs_sample"] is None
 
