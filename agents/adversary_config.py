@@ -36,7 +36,7 @@ class AdversaryTrainConfig:
     n_steps: int = field(default=128, metadata={"help": "PPO rollout steps per slot (default 128)", "metavar": "T"})
     env_id: str = field(
         default="TAE-Stress-v1",
-        metadata={"help": "underlying env: TAE-Stress-v1 or TAE-Stress-Merge-v1 (default v0)", "flag": "--env"},
+        metadata={"help": "underlying env: TAE-Stress-v1 (default) or TAE-Stress-Merge-v1", "flag": "--env"},
     )
     config: dict = field(
         default_factory=dict,
