@@ -54,6 +54,8 @@ SUMMARY_KEYS = (
     "overrides",
     "lane_changes_done",
     "decision_lane_changes",
+    "decision_aborts",
+    "decision_safety_rejections",
     "tae_vehicle_km",
     "tae_slow_share",
     "tae_mean_speed_by_second",
@@ -103,12 +105,18 @@ def _env_config(args: argparse.Namespace) -> dict:
 
 def lane_change_rates(eps: list[dict]) -> dict:
     """Lane changes of the TAE vehicles per vehicle-km and per vehicle-minute over episodes ``eps``: done (the
-    lane under the vehicle changed) and, under ``lane_change_model`` "decision", started by the decision."""
+    lane under the vehicle changed) and, under ``lane_change_model`` "decision", started by the decision; and the
+    decision's overrides: the changes it wanted that ``lane_change_safety`` stopped (also as a share of all it
+    wanted) and those given up on the way when a gap closed."""
     km = sum(e["tae_vehicle_km"] for e in eps)
     minutes = sum(e["tae_designated_steps"] / e["simulation_hz"] for e in eps) / 60.0
     done = sum(e["lane_changes_done"] for e in eps)
     started = sum(e["decision_lane_changes"] for e in eps)
+    rejected = sum(e["decision_safety_rejections"] for e in eps)
     return {
+        "decision_safety_rejections": rejected,
+        "decision_safety_rejected_share": rejected / (started + rejected) if started + rejected else None,
+        "decision_aborts": sum(e["decision_aborts"] for e in eps),
         "tae_vehicle_km": km,
         "tae_vehicle_minutes": minutes,
         "done_per_vehicle_km": done / km if km else None,

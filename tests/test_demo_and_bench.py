@@ -172,6 +172,28 @@ def test_closed_loop_benchmark_drives_traffic_with_the_given_checkpoint(tmp_path
     assert rates["tae_vehicle_km"] > 0 and rates["done_per_vehicle_km"] >= 0
 
 
+def test_closed_loop_lane_change_rates_count_the_decisions_overrides():
+    from benchmarks.closed_loop import lane_change_rates
+
+    def episode(done, started, rejected, aborts):
+        return {
+            "tae_vehicle_km": 10.0,
+            "tae_designated_steps": 600,  # 60 s at 10 Hz
+            "simulation_hz": 10,
+            "lane_changes_done": done,
+            "decision_lane_changes": started,
+            "decision_safety_rejections": rejected,
+            "decision_aborts": aborts,
+        }
+
+    rates = lane_change_rates([episode(2, 3, 1, 0), episode(1, 3, 3, 1)])
+    assert rates["done_per_vehicle_km"] == pytest.approx(3 / 20) and rates["tae_vehicle_minutes"] == pytest.approx(2)
+    assert rates["decision_started_per_vehicle_km"] == pytest.approx(6 / 20)
+    assert rates["decision_safety_rejections"] == 4 and rates["decision_aborts"] == 1
+    assert rates["decision_safety_rejected_share"] == pytest.approx(4 / 10)
+    assert lane_change_rates([episode(0, 0, 0, 0)])["decision_safety_rejected_share"] is None
+
+
 def test_closed_loop_summaries_of_speed_headway_and_ngsim(tmp_path):
     """The stability, warm-up headway and NGSIM summaries of ``benchmarks.closed_loop`` on hand-made episodes."""
     import numpy as np
