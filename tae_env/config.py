@@ -68,7 +68,12 @@ DEFAULT_BEHAVIOR: dict[str, Any] = {
 #: :data:`generators.model_store.BUNDLED_CHECKPOINTS`).
 ENV_VERSIONS: dict[str, dict[str, Any]] = {
     "v0": {},
-    "v1": {"lane_change_model": "decision", "desired_speed_score": "commanded", "spawn_spacing": "commanded"},
+    "v1": {
+        "lane_change_model": "decision",
+        "desired_speed_score": "commanded",
+        "spawn_spacing": "commanded",
+        "lane_change_safety": "population",
+    },
 }
 
 

@@ -461,7 +461,8 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
     speed, kept for the episode, is decoded at reset with the score TAE encodes; ``"commanded"``: with the score its
     behavior program sets, so a swept driver also cruises as its offset score does), spawn_spacing (``"prior"``:
     vehicles start at the headways of their spawn draws; ``"commanded"``: at those their behavior programs command,
-    :func:`tae_env.spawning.respace_to_commanded`), lane_change_safety (``"none"``; ``"population"``: a change the
+    :func:`tae_env.spawning.respace_to_commanded`), lane_change_safety (``"none"``: the decision's own
+    critical gaps only; ``"population"``, v1's default: a change the
     decision starts or continues must also pass the synthetic population's safety test at the driver's score,
     :func:`tae_env.lane_changes.population_safe`; counted in ``decision_safety_rejections``), reaction_time_s (0 s:
     a TAE driver who needs emergency braking brakes that many seconds after the danger began; the danger ends when
@@ -500,7 +501,7 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
       ``git show a90defe:generators/data/tae_0.2.0.safetensors > tae_0.2.0.safetensors`` (or ``tae_0.1.0``) and
       ``config={"checkpoint": "tae_0.2.0.safetensors"}`` (see benchmarks/README.md, "Checkpoints").
       Within v0 and v1: ``episode_metrics`` gained ``decision_safety_rejections`` (the new key
-      ``lane_change_safety``, default ``"none"``), and the ``cpu`` backend's decoder inlines its car-following
+      ``lane_change_safety``, v0's default ``"none"``), and the ``cpu`` backend's decoder inlines its car-following
       callees, which moved its results in the last bits only (episode rewards within 2e-13).
     """
 
@@ -553,6 +554,10 @@ class TAEStressEnvV1(TAEStressEnv):
       speed is decoded at the score its behavior program sets) and ``spawn_spacing="commanded"`` (a driver starts
       at the headway its program commands, so swept traffic needs no warm-up). Every other key is as in v0, which
       stays frozen with its own checkpoint.
+      Within v1: the bundled TAE was retrained on the population whose drivers follow the ACC model and make tight
+      cut-ins (sha256 ``b32ec9df...``; the one before, ``47c4f8a0...``, is in git history at ``3d8cf5c``),
+      and the default ``lane_change_safety`` became ``"population"``: the decision's changes also pass the
+      population's safety test, as the changes of the drivers it learned from did.
     """
 
     VERSION = "v1"

@@ -504,15 +504,15 @@ def test_desired_speed_can_be_decoded_with_the_commanded_score():
 
 
 def test_v1_drives_with_its_own_checkpoint_and_the_latent_governed_defaults():
-    """v1 defaults to TAE's lane-change decision and desired speeds at the commanded score, with the v1 checkpoint;
-    v0 keeps the gap rule, encoded desired speeds and its own checkpoint."""
+    """v1 defaults to TAE's lane-change decision under the population's safety test and desired speeds at the
+    commanded score, with the v1 checkpoint; v0 keeps the gap rule, encoded desired speeds and its own checkpoint."""
     from generators.model_store import default_checkpoint_path
     from tae_env.tae_policy import load_model
 
     v1, v0 = make("TAE-Stress-v1"), make("TAE-Stress-v0")
-    keys = ("lane_change_model", "desired_speed_score", "spawn_spacing")
-    assert tuple(v1.config[k] for k in keys) == ("decision", "commanded", "commanded")
-    assert tuple(v0.config[k] for k in keys) == ("gap_rule", "encoded", "prior")
+    keys = ("lane_change_model", "desired_speed_score", "spawn_spacing", "lane_change_safety")
+    assert tuple(v1.config[k] for k in keys) == ("decision", "commanded", "commanded", "population")
+    assert tuple(v0.config[k] for k in keys) == ("gap_rule", "encoded", "prior", "none")
     assert v1.model is load_model(default_checkpoint_path("v1"))[0]
     assert v0.model is load_model(default_checkpoint_path("v0"))[0] and v0.model is not v1.model
     assert v1.model.cfg.kinematic_sampling and v1.model_metadata["lane_change_decision"]
