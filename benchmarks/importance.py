@@ -237,8 +237,16 @@ def run(args: argparse.Namespace, argv: list[str] | None = None, command: str | 
     return result
 
 
+def _bound(value: float | str | None) -> str:
+    """An interval bound as the table prints it: a number, "inf", or "n/a" where the bootstrap had none (NaN, which
+    a written result holds as None)."""
+    if value is None or (isinstance(value, float) and value != value):
+        return "n/a"
+    return f"{float(value):.2f}"
+
+
 def markdown(result: dict) -> str:
-    """A markdown table of the estimates."""
+    """A markdown table of the estimates (of a run, or of a result file read back)."""
     lines = [
         "| event | reference (naive, N) | naive (n) | importance sampled (n) | covers reference | variance ratio "
         "[joint bootstrap 95 %] | IS hits (ESS, largest share) |",
@@ -252,7 +260,7 @@ def markdown(result: dict) -> str:
             e["variance_ratio_ci95_joint_bootstrap"],
             e["importance_hits"],
         )
-        ratio_text = "n/a" if ratio is None else f"{ratio:.2f}x [{ci[0]:.2f}, {ci[1]:.2f}]"
+        ratio_text = "n/a" if ratio is None else f"{ratio:.2f}x [{_bound(ci[0])}, {_bound(ci[1])}]"
         share = "n/a" if hits["max_share"] is None else f"{hits['max_share']:.0%}"
         lines.append(
             f"| {ev} | {r['rate']:.2%} [{r['ci95'][0]:.2%}, {r['ci95'][1]:.2%}] ({r['episodes']}) | "

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import tae_env  # noqa: F401
-from benchmarks.importance import PILOT_MIN_HITS, choose_shift, estimate
+from benchmarks.importance import EVENTS, PILOT_MIN_HITS, choose_shift, estimate, markdown
 
 
 @pytest.fixture(scope="module")
@@ -142,6 +142,11 @@ def test_bench_importance_end_to_end(tmp_path):
     assert len(prop) == 2 and not {r["seed"] for r in prop} & {r["seed"] for r in ref}
     assert all(r["log_likelihood_ratio"] != 0.0 for r in prop)
     assert set(result["estimates"]) == {"weights", "collision", "any_collision", "ttc_below_2s", "conflict"}
+    table = markdown(result)  # a written result prints its table again, bounds the bootstrap lacked as n/a
+    assert table.count("\n") == 5 and all(f"| {ev} |" in table for ev in EVENTS)
+    result["estimates"]["collision"]["variance_ratio_naive_over_importance"] = 1.0
+    result["estimates"]["collision"]["variance_ratio_ci95_joint_bootstrap"] = [None, "inf"]
+    assert "| 1.00x [n/a, inf] |" in markdown(result)
 
 
 def test_bench_importance_rejects_bad_arguments(capsys):
