@@ -51,7 +51,7 @@ from agents.rollouts import add_pool_arguments, cached_env, check_pool, run_task
 from agents.statistics import mean_interval, wilson_interval
 from benchmarks.report import header, publish
 from generators.errors import BadInput
-from tae_env.config import json_dict_arg
+from tae_env.config import env_checkpoint_identity, json_dict_arg
 
 MODES = ("sample", "sweep", "scripted", "random", "adversary")
 #: Default aggressiveness offsets (sigma) of the sweep modes.
@@ -438,6 +438,8 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         **header("adversary", argv),
         "code": code_revision(),
+        "env": env_id,
+        "checkpoint": env_checkpoint_identity(env_id, (env_config or {}).get("checkpoint")),
         "settings": {**vars(args), "k": k, "env_config": env_config, "seeds": [seeds[0], seeds[-1]]},
         "training": {
             name: {key: record.get(key) for key in ("config", "reward_weights", "ppo", "result", "command")}

@@ -51,6 +51,17 @@ def test_one_and_two_workers_give_the_same_records(results):
     assert two["settings"]["workers"] == 2
 
 
+def test_the_result_names_the_checkpoint_that_drove_the_traffic(results):
+    """Its provenance carries the bundled v1 checkpoint's sha256, not "no TAE checkpoint"."""
+    from benchmarks.report import provenance
+    from generators.model_store import bundled_checkpoint_shas
+
+    one = results[1]
+    assert one["env"] == "TAE-Stress-v1"
+    assert one["checkpoint"]["sha256"] == bundled_checkpoint_shas()["v1"]
+    assert provenance(one)["checkpoint_sha256"] == one["checkpoint"]["sha256"]
+
+
 def test_random_mode_keeps_one_action_generator_across_its_episodes(results):
     """The random mode seeds the action spaces once: the pool runs its episodes in order in one env, as one
     sequential run does, and its second episode differs from a fresh run of the second seed alone."""
