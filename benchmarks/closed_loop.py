@@ -10,7 +10,10 @@ against those done), and the ego's risky (minimum distance < 0.5 m) and collisio
 
 Both report the TAE traffic's speed stability (the share of TAE vehicle-frames below 15 m/s, and the mean TAE
 speed in the last second against the one at 10 s; give ``--env-config '{"duration": 120}'`` for long episodes)
-and the TAE control share with every override counted by kind.
+and the TAE control share with every override counted by kind; under the lane-change decision, its lane changes
+per vehicle-km and per vehicle-minute, the changes the safety test stopped, and the 10 / 50 / 90 % quantiles of the
+bumper gaps to the new leader and follower of the changes it started (the open-loop counterpart is
+``eval-generator``'s knob authority).
 
     python -m benchmarks.closed_loop realism --episodes 200 --json benchmarks/results/closed_loop_realism.json
     python -m benchmarks.closed_loop sweep --episodes 100 --json benchmarks/results/closed_loop_sweep.json
@@ -34,6 +37,7 @@ from agents.evaluation import rate_text
 from agents.rollouts import IDM_EGO, idm_ego_env, play_episode, run_tasks
 from agents.statistics import wilson_interval
 from benchmarks.report import header, publish
+from generators.knob_authority import GAP_QUANTILES
 from generators.labels import INTENTIONS
 from tae_env.config import env_checkpoint_identity, env_version, json_dict_arg
 from tae_env.metrics import HEADWAY_WARM_UP_S, SLOW_SPEED_MPS
@@ -56,6 +60,7 @@ SUMMARY_KEYS = (
     "decision_lane_changes",
     "decision_aborts",
     "decision_safety_rejections",
+    "decision_accepted_gaps_m",
     "tae_vehicle_km",
     "tae_slow_share",
     "tae_mean_speed_by_second",
@@ -101,6 +106,18 @@ def _env_config(args: argparse.Namespace) -> dict:
     one)."""
     config = json_dict_arg(args.env_config)
     return {**config, "checkpoint": args.checkpoint} if args.checkpoint else config
+
+
+def decision_accepted_gaps(eps: list[dict]) -> dict:
+    """Quantiles (``GAP_QUANTILES``, as the open-loop knob authority of :mod:`generators.knob_authority` reports
+    them) of the bumper gaps (m) to the new leader (front) and follower (rear) of the lane changes the decision
+    started over episodes ``eps``, with their counts (sides without a neighbour left out)."""
+    out = {}
+    for side in ("front", "rear"):
+        gaps = np.array([g for e in eps for g in e["decision_accepted_gaps_m"][side] if g is not None])
+        q = {f"q{round(p * 100):02d}": float(np.quantile(gaps, p)) if gaps.size else None for p in GAP_QUANTILES}
+        out[side] = {"count": int(gaps.size), **q}
+    return out
 
 
 def lane_change_rates(eps: list[dict]) -> dict:
@@ -241,6 +258,7 @@ def realism(args: argparse.Namespace) -> dict:
         "offroad_vehicle_step_share": offroad,
         "lane_changes_per_episode": float(np.mean([e["lane_changes_done"] for e in eps])),
         "lane_change_rates": lane_change_rates(eps),
+        "decision_accepted_gaps_m": decision_accepted_gaps(eps),
         "speed_stability": speed_stability(eps),
         "ego_collision_rate": float(np.mean([e["collision"] for e in eps])),
         "ego_risky_rate": float(np.mean([e["risky"] for e in eps])),
@@ -310,6 +328,7 @@ def sweep(args: argparse.Namespace) -> dict:
                 "min_ttc_median_s": float(np.median([e["min_ttc"] for e in group])),
                 "lane_changes_per_episode": float(np.mean([e["lane_changes_done"] for e in group])),
                 "lane_change_rates": lane_change_rates(group),
+                "decision_accepted_gaps_m": decision_accepted_gaps(group),
                 "speed_stability": speed_stability(group),
             }
         )

@@ -501,8 +501,9 @@ class TAEStressEnv(_TAEStress, HighwayEnv):
       ``git show a90defe:generators/data/tae_0.2.0.safetensors > tae_0.2.0.safetensors`` (or ``tae_0.1.0``) and
       ``config={"checkpoint": "tae_0.2.0.safetensors"}`` (see benchmarks/README.md, "Checkpoints").
       Within v0 and v1: ``episode_metrics`` gained ``decision_safety_rejections`` (the new key
-      ``lane_change_safety``, v0's default ``"none"``), and the ``cpu`` backend's decoder inlines its car-following
-      callees, which moved its results in the last bits only (episode rewards within 2e-13).
+      ``lane_change_safety``, v0's default ``"none"``) and ``decision_accepted_gaps_m`` (the bumper gaps, m, to the
+      new leader and follower of each change the decision started), and the ``cpu`` backend's decoder inlines its
+      car-following callees, which moved its results in the last bits only (episode rewards within 2e-13).
     """
 
     SCENARIO = "highway"

@@ -102,6 +102,9 @@ def decision_lane_changes(scene: Scene, free: np.ndarray, rng: np.random.Generat
         start_lane_changes(scene, rows, count_infeasible=False)
         ok = d.intention[rows] > 0
         started = rows[ok]
+        side = d.intention[started] - 1  # 0 left, 1 right
+        picked = np.flatnonzero(go)[ok]
+        scene.metrics.add_decision_gaps(feats["front"][picked, side], feats["rear"][picked, side])
         d.critical_z[started] = critical[ok]
         d.decided[started] = True
         d.lane_change_active[started] = True

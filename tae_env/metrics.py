@@ -109,6 +109,9 @@ class EpisodeMetrics:
         self.decision_lane_changes = 0
         self.decision_aborts = 0
         self.decision_safety_rejections = 0  # lane changes the decision wanted that the safety test stopped
+        # bumper gaps (m) to the new leader and follower of each change the decision started; None: no neighbour
+        self.decision_gaps_front: list[float | None] = []
+        self.decision_gaps_rear: list[float | None] = []
         self.headway_counts = np.zeros(len(HEADWAY_BINS_S) - 1, dtype=np.int64)
         self.headway_counts_after_warm_up = np.zeros(len(HEADWAY_BINS_S) - 1, dtype=np.int64)
         self.headway_sum = 0.0
@@ -125,6 +128,12 @@ class EpisodeMetrics:
     @property
     def risky_any_pair(self) -> bool:
         return self.min_pair_distance < self.risky_distance
+
+    def add_decision_gaps(self, front: np.ndarray, rear: np.ndarray) -> None:
+        """Record the target lane's bumper gaps (m) [N] to the new leader and follower of N changes the decision
+        started (NaN where the side has no neighbour, recorded as None)."""
+        self.decision_gaps_front += [None if np.isnan(g) else float(g) for g in front]
+        self.decision_gaps_rear += [None if np.isnan(g) else float(g) for g in rear]
 
     def add_tae_speeds(self, time_s: float, speeds: np.ndarray) -> None:
         """Record one frame's speeds (m/s) of the live TAE vehicles at ``time_s`` (s since reset): the share below
@@ -178,6 +187,7 @@ class EpisodeMetrics:
             "decision_lane_changes": self.decision_lane_changes,
             "decision_aborts": self.decision_aborts,
             "decision_safety_rejections": self.decision_safety_rejections,
+            "decision_accepted_gaps_m": {"front": self.decision_gaps_front, "rear": self.decision_gaps_rear},
             "tae_vehicle_km": self.tae_distance_m / 1000.0,
             "tae_slow_share": self.tae_slow_steps / max(self.tae_designated_steps, 1),
             "tae_mean_speed_by_second": [total / n if n else float("nan") for total, n in self.tae_speed_by_second],

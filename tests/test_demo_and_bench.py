@@ -259,3 +259,16 @@ def test_closed_loop_benchmark_names_a_missing_checkpoint(tmp_path, capsys):
     with pytest.raises(SystemExit):
         closed_loop.main(["sweep", "--episodes", "1", "--checkpoint", str(tmp_path / "none.safetensors")])
     assert "none.safetensors: no such file" in capsys.readouterr().err
+
+
+def test_closed_loop_accepted_gaps_pool_the_episodes_and_skip_empty_sides():
+    from benchmarks.closed_loop import decision_accepted_gaps
+
+    eps = [
+        {"decision_accepted_gaps_m": {"front": [1.0, None, 3.0], "rear": []}},
+        {"decision_accepted_gaps_m": {"front": [2.0], "rear": [5.0]}},
+    ]
+    gaps = decision_accepted_gaps(eps)
+    assert gaps["front"] == pytest.approx({"count": 3, "q10": 1.2, "q50": 2.0, "q90": 2.8})
+    assert gaps["rear"] == {"count": 1, "q10": 5.0, "q50": 5.0, "q90": 5.0}
+    assert decision_accepted_gaps(eps[:1])["rear"] == {"count": 0, "q10": None, "q50": None, "q90": None}

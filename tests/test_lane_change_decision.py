@@ -239,3 +239,11 @@ def test_population_safety_counts_the_changes_it_stops(tmp_path):
     assert free["decision_safety_rejections"] == 0
     assert safe["decision_safety_rejections"] > 0
     assert safe["decision_lane_changes"] < free["decision_lane_changes"]
+    # each started change records its target lane's bumper gaps; the eager decision alone takes smaller gaps than
+    # it may under the safety test, which keeps every gap open (above the score's gap_front / gap_rear)
+    for run in (free, safe):
+        gaps = run["decision_accepted_gaps_m"]
+        assert len(gaps["front"]) == len(gaps["rear"]) == run["decision_lane_changes"]
+    recorded = [g for side in ("front", "rear") for g in safe["decision_accepted_gaps_m"][side] if g is not None]
+    loose = [g for side in ("front", "rear") for g in free["decision_accepted_gaps_m"][side] if g is not None]
+    assert recorded and min(recorded) > 0.0 and min(loose) < min(recorded)
