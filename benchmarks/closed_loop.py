@@ -37,7 +37,7 @@ from agents.evaluation import rate_text
 from agents.rollouts import IDM_EGO, idm_ego_env, play_episode, run_tasks
 from agents.statistics import wilson_interval
 from benchmarks.report import header, publish
-from generators.knob_authority import GAP_QUANTILES
+from generators.knob_authority import gap_quantiles
 from generators.labels import INTENTIONS
 from tae_env.config import env_checkpoint_identity, env_version, json_dict_arg
 from tae_env.metrics import HEADWAY_WARM_UP_S, SLOW_SPEED_MPS
@@ -109,15 +109,13 @@ def _env_config(args: argparse.Namespace) -> dict:
 
 
 def decision_accepted_gaps(eps: list[dict]) -> dict:
-    """Quantiles (``GAP_QUANTILES``, as the open-loop knob authority of :mod:`generators.knob_authority` reports
-    them) of the bumper gaps (m) to the new leader (front) and follower (rear) of the lane changes the decision
-    started over episodes ``eps``, with their counts (sides without a neighbour left out)."""
-    out = {}
-    for side in ("front", "rear"):
-        gaps = np.array([g for e in eps for g in e["decision_accepted_gaps_m"][side] if g is not None])
-        q = {f"q{round(p * 100):02d}": float(np.quantile(gaps, p)) if gaps.size else None for p in GAP_QUANTILES}
-        out[side] = {"count": int(gaps.size), **q}
-    return out
+    """Quantiles of the bumper gaps (m) to the new leader (front) and follower (rear) of the lane changes the
+    decision started over episodes ``eps``, with their counts (sides without a neighbour left out), as the open-loop
+    knob authority reports them (:func:`generators.knob_authority.gap_quantiles`)."""
+    return {
+        side: gap_quantiles([np.nan if g is None else g for e in eps for g in e["decision_accepted_gaps_m"][side]])
+        for side in ("front", "rear")
+    }
 
 
 def lane_change_rates(eps: list[dict]) -> dict:

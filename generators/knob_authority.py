@@ -124,8 +124,11 @@ def accepted_gaps(batch: dict[str, torch.Tensor], frame: dict[str, torch.Tensor]
     }
 
 
-def _quantiles(v: torch.Tensor) -> dict:
-    v = v[torch.isfinite(v)].numpy().astype(np.float64)
+def gap_quantiles(v: torch.Tensor | np.ndarray | list[float]) -> dict:
+    """The ``GAP_QUANTILES`` (keys q10, q50, q90; None when empty) of gaps ``v`` [N] (m) and their count, NaN and
+    infinite gaps (no neighbour) left out."""
+    v = np.asarray(v, dtype=np.float64)
+    v = v[np.isfinite(v)]
     out: dict = {"count": int(v.size)}
     for q in GAP_QUANTILES:
         out[f"q{round(q * 100):02d}"] = float(np.quantile(v, q)) if v.size else None
@@ -154,8 +157,8 @@ def lane_change_authority(
         "decoded_left_share": float((changed & (side > 0)).float().mean()),
         "decoded_right_share": float((changed & (side < 0)).float().mean()),
         "decoded_lane_changes": int(changed.sum()),
-        "accepted_gap_front_m": _quantiles(gaps["front"][changed]),
-        "accepted_gap_rear_m": _quantiles(gaps["rear"][changed]),
+        "accepted_gap_front_m": gap_quantiles(gaps["front"][changed]),
+        "accepted_gap_rear_m": gap_quantiles(gaps["rear"][changed]),
     }
 
 
