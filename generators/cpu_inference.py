@@ -117,6 +117,20 @@ class CpuTAE:
             x_w.append(_fold(f2w, wc))
             x_b.append(_fold(f2b[None], wc)[0] + bc)
             w_ctx = w1[3 + g : 3 + g + cfg.decoder_context_dim]
+        #: the refiner (TAEConfig.refiner): its first layer's rows of z_int, z_gauss and the reference plan, with
+        #: its bias, then its second and third layers; its rows of x are folded into mats[2]'s last columns
+        self._refiner = None
+        if model.refiner is not None:
+            r1, r2, r3 = model.refiner[0], model.refiner[2], model.refiner[4]
+            rw = _np(r1.weight).T  # rows: z_int (3), z_gauss (G), x (D), reference plan (2F)
+            d = cfg.feature_dim
+            x_w.append(_fold(f2w, rw[3 + g : 3 + g + d]))
+            x_b.append(_fold(f2b[None], rw[3 + g : 3 + g + d])[0])
+            self._refiner = tuple(
+                np.ascontiguousarray(a)
+                for a in (rw[:3], rw[3 : 3 + g], rw[3 + g + d :], _np(r1.bias), _np(r2.weight).T, _np(r2.bias),
+                          _np(r3.weight).T, _np(r3.bias))
+            )  # fmt: skip
         heads = (model.enc_int, model.enc_agg, model.enc_gauss)
         width = model.enc_trunk[2].weight.shape[0]
         int_w = _np(model.enc_int.weight).T  # [D (+ 1 for the score u), 3]
@@ -241,7 +255,7 @@ class CpuTAE:
                 torch.as_tensor(lane_nodes, dtype=torch.float32)[torch.as_tensor(lane_idx, dtype=torch.int64)],
                 torch.as_tensor(lane_ok, dtype=torch.bool),
             ).numpy()
-        lead, int_base, logits, z_int, u, z_gauss, dec_base = encode_scene(
+        lead, int_base, logits, z_int, u, z_gauss, dec_base, refiner_x = encode_scene(
             np.ascontiguousarray(states, dtype=np.float32),
             mask,
             np.ascontiguousarray(sizes, dtype=np.float32),
@@ -263,7 +277,7 @@ class CpuTAE:
             self._int_u is not None,
             np.ascontiguousarray(lane_kin, dtype=np.float32),
         )
-        return {
+        enc = {
             "lead": lead,
             "gap": lead[:, 0],
             "speed": lead[:, 1],
@@ -276,6 +290,9 @@ class CpuTAE:
             "z_gauss": z_gauss,
             "dec_base": dec_base,
         }
+        if self._refiner is not None:
+            enc["refiner_base"] = refiner_x + z_gauss @ self._refiner[1] + self._refiner[3]
+        return enc
 
     def intention_logits(self, enc: dict[str, np.ndarray], u: np.ndarray) -> np.ndarray:
         """Intention logits [B, 3] (float32) of an :meth:`encode` output at the aggressiveness scores u [B] (as
@@ -308,14 +325,42 @@ class CpuTAE:
         """
         b = len(enc["lead"])
         given = np.full(b, np.nan) if v_desired is None else np.ascontiguousarray(v_desired, dtype=np.float64)
+        origin = np.zeros((b, 2)) if origin is None else np.ascontiguousarray(origin, dtype=np.float64)
+        u_fixed = np.ascontiguousarray(u_fixed, dtype=np.float64)
+        intention = np.ascontiguousarray(intention, dtype=np.int64)
+        plan, speed, finite = self._first_stage(enc, u_fixed, intention, given, origin)
+        if self._refiner is None:
+            return plan, speed, finite
+        reference = plan
+        if not np.isnan(u_fixed).all():  # the first stage at the encoded score
+            reference = self._first_stage(enc, np.full(b, np.nan), intention, given, origin)[0]
+        plan = plan + self._refinement(enc, intention, reference - origin[:, None, :])
+        return plan, speed, finite & np.isfinite(plan).all(axis=(1, 2))
+
+    def _refinement(self, enc: dict[str, np.ndarray], intention: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """The refiner's correction [B, F, 2] (m) of plans whose first stage at the encoded score is ``reference``
+        [B, F, 2] (m, relative to the present positions); as :meth:`generators.tae.TAE.refinement`."""
+        w_int, _, w_ref, _, w2, b2, w3, b3 = self._refiner
+        steps = self.cfg.future_steps
+        z_int = np.where((intention >= 0)[:, None], np.eye(3, dtype=np.float32)[intention.clip(min=0)], enc["z_int"])
+        t = np.arange(1, steps + 1) * DT_S
+        rel = ((reference - enc["v0"][:, None, :] * t[None, :, None]) * (10.0 / POS_SCALE_M)).astype(np.float32)
+        h = np.maximum(enc["refiner_base"] + z_int.astype(np.float32) @ w_int + rel.reshape(len(rel), -1) @ w_ref, 0.0)
+        h = np.maximum(h @ w2 + b2, 0.0)
+        return (h @ w3 + b3).reshape(-1, steps, 2).astype(np.float64) * (POS_SCALE_M / 10.0)
+
+    def _first_stage(
+        self, enc: dict[str, np.ndarray], u_fixed: np.ndarray, intention: np.ndarray, given: np.ndarray, origin
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`decode` without the refiner."""
         return decode_plans(
             enc["dec_base"],
             enc["z_int"],
             enc["u"],
-            np.ascontiguousarray(u_fixed, dtype=np.float64),
-            np.ascontiguousarray(intention, dtype=np.int64),
+            u_fixed,
+            intention,
             given,
-            np.zeros((b, 2)) if origin is None else np.ascontiguousarray(origin, dtype=np.float64),
+            origin,
             *self._dec,
             enc["lead"],
             self.mu,

@@ -346,7 +346,8 @@ def encode_scene(
     """The whole encoder (see :meth:`generators.cpu_inference.CpuTAE.encode`); ``cnn`` holds the history CNN's
     arrays, ``mats`` / ``vecs`` the dense layers' weights and biases in the order of ``CpuTAE.mats``; ``int_u`` [3]
     the intention head's weights of the score u, read if ``int_sees_u``; ``lane_kin`` [B, K] the lane kinematics
-    appended to the fusion layer's input (K = 0 for a model that does not read them)."""
+    appended to the fusion layer's input (K = 0 for a model that does not read them). Also returns the refiner's
+    first layer on the context x (the columns of ``mats[2]`` after the decoder context's; none without one)."""
     convs, gammas, betas, cols0, cols1, cols2, out_w, out_b = cnn
     actor = history_cnn(states, mask, convs, gammas, betas, cols0, cols1, cols2, out_w, out_b)
     proj = np.dot(actor, mats[0]) + vecs[0]
@@ -378,8 +379,9 @@ def encode_scene(
     heads = np.dot(hidden, mats[4]) + vecs[4]  # [B, 3 + 1 + G]: intention logits, score, z_gauss
     # the decoder's first layer on z_gauss and the context (its z_int and u terms are added in decode_plans)
     dec_base = np.dot(np.ascontiguousarray(heads[:, 4:]), mats[5]) + vecs[5]
-    if xt.shape[1] > width:
-        dec_base += np.dot(np.ascontiguousarray(xt[:, width:]), mats[6])
+    ctx_end = width + mats[6].shape[0]
+    if ctx_end > width:
+        dec_base += np.dot(np.ascontiguousarray(xt[:, width:ctx_end]), mats[6])
     z_int = np.empty((b, 3), np.float32)
     u = np.empty(b, np.float32)
     int_base = heads[:, :3].copy()
@@ -400,7 +402,7 @@ def encode_scene(
         z_int[i, 0] = e0 / total
         z_int[i, 1] = e1 / total
         z_int[i, 2] = e2 / total
-    return lead, int_base, logits, z_int, u, heads[:, 4:].copy(), dec_base
+    return lead, int_base, logits, z_int, u, heads[:, 4:].copy(), dec_base, np.ascontiguousarray(xt[:, ctx_end:])
 
 
 @_jit

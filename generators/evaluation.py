@@ -3,7 +3,10 @@
 Models and settings are compared and chosen on the validation split; the test split is for the chosen model,
 reported once. Metrics (all on the same windows):
 
-- prediction: ADE / FDE at 3 s (m) of the most-likely trajectory, minADE / minFDE over the six behavior modes;
+- prediction: ADE / FDE at 3 s (m) of the decoding of the encoded latents (the autoencoder's reconstruction, which
+  training's val figures and model selection read; TAE's intention as the encoded probabilities), of the most-likely
+  behavior mode (``most_likely_mode_*``: TAE's most probable intention as one-hot; the same trajectory for the
+  vanilla AAE) and minADE / minFDE over the six behavior modes;
 - behavior prediction: intention accuracy, balanced accuracy, per-class recall and precision and the confusion
   matrix (:mod:`generators.intention_metrics`), beside a majority-class and a lateral-velocity baseline;
   aggressiveness MSE (s^2) and MSE / label variance;
@@ -63,9 +66,9 @@ def displacement_errors(pred: torch.Tensor, truth: torch.Tensor) -> dict[str, fl
 
 @torch.no_grad()
 def run_model(model: TAE, data: dict[str, torch.Tensor], batch_size: int = 1024, seed: int = 0) -> dict:
-    """Encodings, most-likely and six-mode trajectories of every window (tensors concatenated over batches):
-    ``cands`` [N, 6, F, 2] decode the encoded remaining latent (prediction), ``generated`` the
-    :func:`generation_latents` (generation diversity)."""
+    """Encodings and trajectories of every window (tensors concatenated over batches): ``encoded`` [N, F, 2] decodes
+    the encoded latents, ``cands`` [N, 6, F, 2] the six behavior modes with the encoded remaining latent
+    (``most_likely`` is the first), ``generated`` the :func:`generation_latents` (generation diversity)."""
     model.eval()
     gen = torch.Generator().manual_seed(seed)
     parts: dict[str, list] = {}
@@ -75,7 +78,7 @@ def run_model(model: TAE, data: dict[str, torch.Tensor], batch_size: int = 1024,
         out = model(model_inputs(b), rollout="numba")
         lat = candidate_latents(model, out, gen)
         cands = decode_latent_sets(model, out, lat, rollout="numba")
-        rec = {"cands": cands, "most_likely": cands[:, 0], "generated": cands}
+        rec = {"encoded": out["traj"], "cands": cands, "most_likely": cands[:, 0], "generated": cands}
         if not model.vanilla:
             rec["generated"] = decode_latent_sets(model, out, generation_latents(model, out, gen), rollout="numba")
             rec.update(int_logits=out["int_logits"], tau=out["tau"][:, 0], u=out["u"][:, 0])
@@ -217,7 +220,12 @@ def evaluate(
     result["logged_dpgmm_clusters"] = dpgmm_cluster_counts(truth[: diversity_windows * 6].numpy(), seed)
     for name, model in models.items():
         res = run_model(model, data, seed=seed)
-        entry = {**displacement_errors(res["most_likely"], truth), **displacement_errors(res["cands"], truth)}
+        mode = displacement_errors(res["most_likely"], truth)
+        entry = {
+            **displacement_errors(res["encoded"], truth),
+            **{f"most_likely_mode_{k}": v for k, v in mode.items()},
+            **displacement_errors(res["cands"], truth),
+        }
         gen = res["generated"][:diversity_windows].reshape(-1, *truth.shape[1:]).numpy()
         entry["dpgmm_clusters"] = dpgmm_cluster_counts(gen, seed)
         if dpgmm_repeats > 1:
@@ -244,8 +252,8 @@ def longitudinal_errors(pred: torch.Tensor, truth: torch.Tensor) -> dict[str, fl
 
 
 def evaluate_real_pairs(model: TAE, pairs_dir: str, work_dir: str) -> dict:
-    """ADE / FDE (longitudinal) of TAE's most-likely trajectory and of constant velocity on the held-out ``test/``
-    split of NGSIM car-following pairs (imported into ``work_dir``). Never trains or tunes on that split."""
+    """ADE / FDE (longitudinal) of TAE's decoding of its encoded latents and of constant velocity on the held-out
+    ``test/`` split of NGSIM car-following pairs (imported into ``work_dir``). Never trains or tunes on that split."""
     from generators import dataset as ds
     from generators.real_data import import_dataset
 
@@ -256,7 +264,7 @@ def evaluate_real_pairs(model: TAE, pairs_dir: str, work_dir: str) -> dict:
     return json_safe(
         {
             "windows": int(data["target_fut"].shape[0]),
-            "tae": longitudinal_errors(res["most_likely"], data["target_fut"]),
+            "tae": longitudinal_errors(res["encoded"], data["target_fut"]),
             "constant_velocity": longitudinal_errors(constant_velocity(data), data["target_fut"]),
         }
     )

@@ -17,6 +17,9 @@ Pipeline for a batch of B agents (shapes in brackets):
   base motion follows an optimal-velocity law behind the leader whose steady-state time headway is tau itself
   (:func:`car_following_rollout`), so the aggressiveness latent means what its label means and acts monotonically
   (a shorter tau closes the gap). The fully-connected layers do not see tau.
+- **Refiner** (optional, :attr:`TAEConfig.refiner`): a second stage that corrects the plan from x, the intention
+  and remaining latents and the plan at the window's own encoded score, the same correction whatever score the
+  caller commands.
 - **Mode classifier**: scores the behavior-conditioned candidate trajectories for multi-modal prediction.
 
 ``variant="vanilla"`` is the baseline adversarial autoencoder: the same feature extractor and decoder layers, a
@@ -94,6 +97,11 @@ class TAEConfig:
             (:meth:`TAE.intention_logits`); off as in checkpoints of 0.3.0 and before.
         lane_kinematics_input: the context feature x also reads :func:`generators.tae_features.lane_kinematics`
             (the target's lateral offset and velocities relative to its nearest lane segment); off as in
+            checkpoints of 0.3.0 and before.
+        refiner: a second decoder stage (:meth:`TAE.refinement`) corrects the plan from the context x, the intention
+            and remaining latents and the plan decoded at the window's own encoded score, which the first stage
+            cannot see; the correction does not depend on the score a caller commands, so the aggressiveness knob
+            moves the plan exactly as without it. Both variants (the vanilla AAE's reads its own plan); off as in
             checkpoints of 0.3.0 and before.
         future_steps, history_steps: trajectory lengths at 10 Hz.
         agg_mu, agg_sigma: log-normal prior of the time headway (mean and std of ln tau, tau in s).
@@ -197,6 +205,14 @@ class TAEConfig:
             "(the drift that precedes a lane change; default off)",
         },
     )
+    refiner: bool = field(
+        default=False,
+        metadata={
+            "negatable": True,
+            "help": "add a decoder stage that corrects the plan from the context and the plan at the window's "
+            "encoded score (the same correction whatever score is commanded; default off)",
+        },
+    )
     future_steps: int = 30
     history_steps: int = 20
     agg_mu: float = 1.0
@@ -241,7 +257,13 @@ class TAEConfig:
         if not (isinstance(approach, int | float) and 0.0 <= approach <= 15.0):
             raise ValueError(f"approach_speed_mps must be 0 (off) or within (0, 15] m/s, got {approach!r}")
         object.__setattr__(self, "approach_speed_mps", float(approach))
-        for name in ("velocity_difference", "kinematic_sampling", "intention_headway_input", "lane_kinematics_input"):
+        for name in (
+            "velocity_difference",
+            "kinematic_sampling",
+            "intention_headway_input",
+            "lane_kinematics_input",
+            "refiner",
+        ):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if not self.agg_sigma > 0:
@@ -310,6 +332,8 @@ class TAE(nn.Module):
         fc_in = cfg.latent_dim - (0 if self.vanilla or self.decoder_sees_u else 1) + cfg.decoder_context_dim
         self.decoder = _mlp([fc_in, h, h, cfg.future_steps * 2 + 2])
         self.mode_classifier = _mlp([d + cfg.future_steps * 2 + cfg.latent_dim, 64, 1])
+        ref_in = (cfg.latent_dim if self.vanilla else N_INTENTIONS + cfg.gauss_dim) + d + cfg.future_steps * 2
+        self.refiner = _mlp([ref_in, h, h, cfg.future_steps * 2]) if cfg.refiner else None
 
     def discriminators(self) -> list[nn.Module]:
         """The discriminators, one per latent group."""
@@ -399,6 +423,18 @@ class TAE(nn.Module):
         vanilla variant has no rollout and returns its present speed. ``terms``: a callable computing
         :meth:`decoder_terms` (e.g. a traced one; default the method itself). ``rollout``: as in :meth:`decode`.
         """
+        plan, speed = self._first_stage(latents, x, lead, v_desired, terms, rollout)
+        if self.refiner is None:
+            return plan, speed
+        reference = plan
+        if not self.vanilla:
+            u_own = self.encode_features(x, lead)["u"]
+            if not torch.equal(u_own, latents["u"]):
+                reference = self._first_stage({**latents, "u": u_own}, x, lead, v_desired, terms, rollout)[0]
+        return plan + self.refinement(latents, x, lead, reference), speed
+
+    def _first_stage(self, latents, x, lead, v_desired, terms, rollout) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`decode_with_speed` without the refiner."""
         cfg = self.cfg
         v0 = lead["v0"]
         if self.vanilla:
@@ -428,6 +464,21 @@ class TAE(nn.Module):
             rollout=rollout,
         )
         return torch.stack([long, lat], dim=-1) + res, v_desired
+
+    def refinement(
+        self, latents: dict[str, torch.Tensor], x: torch.Tensor, lead: dict[str, torch.Tensor], reference: torch.Tensor
+    ) -> torch.Tensor:
+        """The refiner's correction [B, F, 2] (m) from the latents (``z_int`` [B, 3] and ``z_gauss``; not the
+        score), the context x [B, D] and the first stage's ``reference`` plan [B, F, 2] (m) at the window's encoded
+        score, read relative to constant velocity (:attr:`TAEConfig.refiner`)."""
+        cfg = self.cfg
+        t = torch.arange(1, cfg.future_steps + 1, dtype=x.dtype, device=x.device) * DT_S
+        rel = (reference - lead["v0"].unsqueeze(1) * t.view(1, -1, 1)) * (10.0 / POS_SCALE_M)
+        parts = [latents["z_gauss"], x, rel.reshape(rel.shape[0], -1)]
+        if not self.vanilla:
+            parts.insert(0, latents["z_int"])
+        out = self.refiner(torch.cat(parts, dim=-1))
+        return out.reshape(-1, cfg.future_steps, 2) * (POS_SCALE_M / 10.0)
 
     def decoder_terms(
         self,

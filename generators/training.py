@@ -63,9 +63,9 @@ def init_weights(model: nn.Module, generator: torch.Generator) -> None:
                     nn.init.uniform_(module.bias, -bound, bound, generator=generator)
         if isinstance(model, TAE):
             # the decoder starts as its physical base motion (car following / constant velocity): zero residual
-            last = model.decoder[-1]
-            nn.init.zeros_(last.weight)
-            nn.init.zeros_(last.bias)
+            for last in [model.decoder[-1]] + ([model.refiner[-1]] if model.refiner is not None else []):
+                nn.init.zeros_(last.weight)
+                nn.init.zeros_(last.bias)
 
 
 def _bce(logits: torch.Tensor, real: bool) -> torch.Tensor:
@@ -84,6 +84,7 @@ class TAETrainer:
         enc = [p for head in model.encoder_heads() for p in head.parameters()]
         feat = list(model.features.parameters())
         dec = [*model.decoder.parameters(), *(model.dec_context.parameters() if model.dec_context else [])]
+        dec += list(model.refiner.parameters()) if model.refiner is not None else []
         disc = [p for d in model.discriminators() for p in d.parameters()]
         self.pred_params = feat + enc + dec + list(model.mode_classifier.parameters())
         self.semi_params = feat + enc

@@ -43,6 +43,7 @@ OPTION_CHANGES = {
     "future_steps": 21,
     "gauss_dim": 4,
     "decoder_hidden": 64,
+    "refiner": True,
 }
 #: The options only the encoder (or the variant choice) reads (the intention head's input: tests/test_cpu_inference.py).
 ENCODER_OPTIONS = {

@@ -52,6 +52,8 @@ def random_scene(rng: np.random.Generator, vehicles: int, lanes: int = 40, hist:
         (TAEConfig(braking_urgency_power=2.0), 8),  # braking that grows with how far too fast a driver is
         (TAEConfig(velocity_difference=True), 8),  # the string-stable rollout
         (TAEConfig(intention_headway_input=True), 8),  # the intention head that sees the aggressiveness score
+        (TAEConfig(refiner=True, decoder_headway_input=True), 9),  # the second decoder stage
+        (TAEConfig(refiner=True, decoder_context_dim=0), 6),
     ],
 )
 def test_cpu_twin_matches_torch(config, vehicles):

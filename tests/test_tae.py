@@ -104,6 +104,35 @@ def test_decoder_can_see_the_aggressiveness_score_and_old_configs_keep_their_dec
     torch.testing.assert_close(same[0][2], same[1][2])
 
 
+@pytest.mark.parametrize("variant", ["tae", "vanilla"])
+def test_the_refiner_corrects_the_plan_and_keeps_the_knob(batch, variant):
+    b, prior = batch
+    model = _model(prior, refiner=True, variant=variant, decoder_headway_input=variant == "tae")
+    plain = _model(prior, variant=variant, decoder_headway_input=variant == "tae")
+    legacy = model.cfg.to_dict()
+    del legacy["refiner"]  # as written by 0.3.0 and before: no refiner
+    assert TAEConfig.from_dict(legacy) == plain.cfg and plain.refiner is None
+    # the refiner trains with the prediction loss, from a zero correction (init_weights); the other weights are
+    # drawn as without it
+    trainer = TAETrainer(model, TrainConfig(seed=0, lr_pred=1e-3))
+    TAETrainer(plain, TrainConfig(seed=0))
+    with torch.no_grad():
+        torch.testing.assert_close(model(b)["traj"], plain(b)["traj"])
+    first = trainer.step(b)["pred"]
+    for _ in range(30):
+        last = trainer.step(b)["pred"]
+    assert last < first and model.refiner[-1].weight.abs().sum() > 0
+    plain.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("refiner.")})
+    with torch.no_grad():
+        out, ref = model(b), plain(b)
+        assert not torch.allclose(out["traj"], ref["traj"])
+        if variant == "tae":  # a commanded score moves the plan exactly as it moves the first stage's plan
+            shifted = {**out, "u": out["u"] - 1.5}
+            moved = model.decode(shifted, out["x"], out["lead"]) - out["traj"]
+            torch.testing.assert_close(moved, plain.decode(shifted, out["x"], out["lead"]) - ref["traj"])
+            assert moved.abs().max() > 0.1
+
+
 def test_every_loss_decreases_on_a_fixed_batch(batch):
     b, prior = batch
     model = _model(prior)

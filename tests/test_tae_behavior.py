@@ -136,13 +136,18 @@ def test_evaluation_report_and_cli(tmp_path, tiny_dataset, capsys):
     result = evaluate(models, ds.load_split(root, "test"), max_windows=200, diversity_windows=30, dpgmm_repeats=2)
     for name in ("tae", "vanilla_aae"):
         entry = result[name]
-        assert entry["ade_m"] > 0 and entry["min_ade_m"] <= entry["ade_m"] + 1e-6
+        assert entry["ade_m"] > 0 and entry["min_ade_m"] <= entry["most_likely_mode_ade_m"] + 1e-6
         assert set(entry["dpgmm_clusters"]) == {"0.05", "0.03", "0.01"}
         assert (
             len(entry["dpgmm_clusters_per_seed"]) == 2
             and entry["dpgmm_clusters_per_seed"][0] == entry["dpgmm_clusters"]
         )
+    # the vanilla AAE's most-likely mode is its encoded latent; TAE's reconstruction decodes the encoded
+    # intention probabilities, its most-likely mode the most probable intention
+    vanilla = result["vanilla_aae"]
+    assert vanilla["ade_m"] == pytest.approx(vanilla["most_likely_mode_ade_m"], abs=1e-6)
     tae = result["tae"]
+    assert tae["ade_m"] != tae["most_likely_mode_ade_m"]
     assert set(tae["dpgmm_clusters_encoded_remaining"]) == {"0.05", "0.03", "0.01"}
     assert "dpgmm_clusters_encoded_remaining" not in result["vanilla_aae"]
     assert 0.0 <= tae["intention_accuracy"] <= 1.0
