@@ -21,6 +21,9 @@ from tae_env.surrogate_safety import EPISODE_KEYS
 #: Results format: version 2 writes infinities as "inf" / "-inf" (version 1 wrote null), see generators.atomic_io.
 FORMAT = "tae-stress-eval-agent/2"
 RATE_KEYS = ("collision", "at_fault", "risky")
+#: Rates of :func:`summarize`: ``RATE_KEYS`` and the surrogate safety measures' conflict flag (None on a plain
+#: highway-env env, which does not measure it).
+SUMMARY_RATE_KEYS = (*RATE_KEYS, "conflict")
 MEAN_KEYS = ("ego_mean_speed_mps", "ego_distance_m")
 
 
@@ -131,8 +134,8 @@ def summarize(records: list[dict]) -> dict:
     """Rates with Wilson intervals and means with t intervals over episode records."""
     n = len(records)
     out: dict[str, Any] = {"episodes": n}
-    for k in RATE_KEYS:
-        vals = [r[k] for r in records if r[k] is not None]
+    for k in SUMMARY_RATE_KEYS:
+        vals = [r[k] for r in records if r.get(k) is not None]
         if not vals:
             out[f"{k}_rate"] = None
             continue
@@ -172,10 +175,11 @@ def markdown(result: dict) -> str:
     dlo, dhi = s["ego_distance_m_ci95"]
     cfg = result["config"]
     return (
-        "| policy | env | behavior | episodes | collision | at fault | risky | mean speed (m/s) | distance (m) |\n"
-        "|---|---|---|---|---|---|---|---|---|\n"
+        "| policy | env | behavior | episodes | collision | at fault | risky | conflict | mean speed (m/s) | "
+        "distance (m) |\n"
+        "|---|---|---|---|---|---|---|---|---|---|\n"
         f"| {cfg['policy']} | {cfg['env']} | {cfg['behavior']} | {s['episodes']} | {rate_text(s, 'collision')} | "
-        f"{rate_text(s, 'at_fault')} | {rate_text(s, 'risky')} | "
+        f"{rate_text(s, 'at_fault')} | {rate_text(s, 'risky')} | {rate_text(s, 'conflict')} | "
         f"{s['ego_mean_speed_mps_mean']:.2f} [{lo:.2f}, {hi:.2f}] | "
         f"{s['ego_distance_m_mean']:.0f} [{dlo:.0f}, {dhi:.0f}] |"
     )

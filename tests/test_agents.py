@@ -129,13 +129,15 @@ def test_make_policy_errors_name_the_choices(tmp_path):
 def test_rates_have_wilson_intervals_and_evaluation_is_repeatable():
     lo, hi = wilson_interval(0, 100)
     assert lo == 0.0 and 0.03 < hi < 0.04
-    s = summarize(
-        [
-            {"collision": True, "at_fault": True, "risky": True, "ego_mean_speed_mps": 20.0, "ego_distance_m": 100},
-            {"collision": False, "at_fault": False, "risky": False, "ego_mean_speed_mps": 24.0, "ego_distance_m": 120},
-        ]
-    )
+    records = [
+        {"collision": True, "at_fault": True, "risky": True, "ego_mean_speed_mps": 20.0, "ego_distance_m": 100},
+        {"collision": False, "at_fault": False, "risky": False, "ego_mean_speed_mps": 24.0, "ego_distance_m": 120},
+    ]
+    s = summarize(records)
     assert s["collision_rate"] == 0.5 and s["ego_mean_speed_mps_mean"] == 22.0
+    assert s["conflict_rate"] is None  # records without the surrogate safety measures
+    with_ssm = summarize([{**r, "conflict": c} for r, c in zip(records, (True, False), strict=True)])
+    assert with_ssm["conflict_rate"] == 0.5 and with_ssm["conflict_rate_ci95"] == list(wilson_interval(1, 2))
     cfg = AgentEvalConfig(policy="keep-lane", behavior={"program": "sweep", "offset": 1.0}, episodes=2, config=SMALL)
     a = evaluate(cfg, progress=False)
     b = evaluate(cfg, progress=False)
