@@ -427,10 +427,16 @@ class TAE(nn.Module):
         if self.refiner is None:
             return plan, speed
         reference = plan
-        if not self.vanilla:
+        if not self.vanilla:  # the first stage at the encoded score, for the rows decoded with another one
             u_own = self.encode_features(x, lead)["u"]
-            if not torch.equal(u_own, latents["u"]):
-                reference = self._first_stage({**latents, "u": u_own}, x, lead, v_desired, terms, rollout)[0]
+            rows = (u_own != latents["u"]).any(-1).nonzero()[:, 0]
+            if rows.numel():
+                sub = {k: latents[k][rows] for k in ("z_int", "z_gauss")}
+                sub["u"] = u_own[rows]
+                given = None if v_desired is None else v_desired[rows]
+                lead_rows = {k: v[rows] for k, v in lead.items()}
+                again = self._first_stage(sub, x[rows], lead_rows, given, terms, rollout)[0]
+                reference = plan.index_put((rows,), again)
         return plan + self.refinement(latents, x, lead, reference), speed
 
     def _first_stage(self, latents, x, lead, v_desired, terms, rollout) -> tuple[torch.Tensor, torch.Tensor]:
