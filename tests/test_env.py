@@ -305,14 +305,27 @@ def test_idm_ego_drives_itself_and_ignores_actions():
         make("TAE-Stress-v0", ego_vehicle_type="highway_env.vehicle.NoSuchVehicle")
 
 
-def test_every_backend_computes_the_same_plans():
+@pytest.mark.parametrize("refiner", [False, True])
+def test_every_backend_computes_the_same_plans(refiner):
     """The compiled CPU twin, the traced and the eager torch module agree on a replan with mixed behavior latents
-    (encoded and fixed aggressiveness, encoded and forced intentions, decoded and given desired speeds)."""
+    (encoded and fixed aggressiveness, encoded and forced intentions, decoded and given desired speeds); also for a
+    model with the refiner (the bundled weights and a random refiner)."""
+    import dataclasses
+
+    import torch
+
+    from generators.tae import TAE as TAEModel
     from tae_env.tae_policy import BACKENDS, TAEPolicy
 
     env = make("TAE-Stress-v0", vehicles_count=20)
     env.reset(seed=0)
     env.step(1)
+    model = env.model
+    if refiner:
+        torch.manual_seed(0)
+        model = TAEModel(dataclasses.replace(env.model.cfg, refiner=True)).eval()
+        missing = model.load_state_dict(env.model.state_dict(), strict=False).missing_keys
+        assert missing and all(k.startswith("refiner.") for k in missing)
     s = env.traffic
     states, mask = env.history.ordered()
     rows = np.flatnonzero(s.kind == TAE)
@@ -321,7 +334,7 @@ def test_every_backend_computes_the_same_plans():
     u_fixed = np.where(k % 2 == 0, np.nan, 1.5 - (k % 3))
     intention = k % 4 - 1  # -1 encoded, 0 keep, 1 left, 2 right
     v_desired = np.where(k % 3 == 0, np.nan, 28.0)
-    policies = {b: TAEPolicy(env.model, env.road.network, backend=b) for b in BACKENDS}
+    policies = {b: TAEPolicy(model, env.road.network, backend=b) for b in BACKENDS}
     out = {b: p.plan(states, mask, sizes, rows, u_fixed, intention, v_desired) for b, p in policies.items()}
     ref = out["eager"]
     assert ref["finite"].all()

@@ -15,7 +15,7 @@ from generators.training import TAETrainer, TrainConfig, prior_from_labels
 from tests.test_cpu_inference import random_scene
 
 SMALL = dict(feature_dim=32, actor_channels=16, lane_dim=16, decoder_hidden=32)
-OPTIONS = ("velocity_difference", "intention_headway_input", "lane_kinematics_input")
+OPTIONS = ("velocity_difference", "intention_headway_input", "lane_kinematics_input", "refiner")
 
 
 @pytest.fixture(scope="module")
