@@ -8,8 +8,8 @@ Two implementations of one law, one per use:
   ``rollout="numba"`` runs it on torch tensors, and :mod:`generators.cpu_inference` runs it inside its decoder.
 
 Every option of the law (braking relaxation cap, braking urgency, velocity-difference term, relaxation cap relative
-to the headway, approach speed) is implemented in both and nowhere else; the parity test
-(``tests/test_car_following.py``) checks that they agree and that each option changes both.
+to the headway, approach speed, gentle braking for a leader that is not slower) is implemented in both and nowhere
+else; the parity test (``tests/test_car_following.py``) checks that they agree and that each option changes both.
 
 The headway options (``relax_headway_ratio``, ``approach_speed_mps``) keep the linear analysis below: the
 relaxation cap only sets which ``k`` the gain sees, and the approach speed only raises the speed cap above the
@@ -70,11 +70,11 @@ def substeps(steps: int, substep_s: float = SUBSTEP_S) -> tuple[int, float]:
 @numba.njit(cache=True)  # IEEE arithmetic, no fastmath: the float64 operations in the order written
 def follow_leader(
     v_now, gap, lead_speed, tau, v_desired, relax, brake_relax, n_sub, h, min_gap_m, urgency_power,
-    velocity_difference, relax_ratio, approach_speed, coarse, coarse_v,
+    velocity_difference, relax_ratio, approach_speed, cut_in_braking, coarse, coarse_v,
 ):  # pragma: no cover - compiled  # fmt: skip
     """One follower's positions ``coarse`` and speeds ``coarse_v`` [n_sub + 1] (m from now and m/s, at 0, h, 2h,
     ... s) under the law of :func:`car_following_rollout` (all arguments scalars: speeds m/s, gap m, times s;
-    ``velocity_difference`` bool; ``relax_ratio`` and ``approach_speed`` 0 = off)."""
+    ``velocity_difference`` bool; ``relax_ratio``, ``approach_speed`` and ``cut_in_braking`` 0 = off)."""
     v = max(v_now, 0.0)
     lead_step = lead_speed * h
     has_leader = gap < NO_LEADER_GAP_M
@@ -105,6 +105,8 @@ def follow_leader(
             gain = min(max(STRING_MARGIN / tau - half_rate, 0.0), 1.0 / h - half_rate)
             acc = acc + gain * (lead_speed - v)
         limit = 3.0 if acc > 0 else 8.0  # soft limits: 3 tanh(a / 3) accelerating, 8 tanh(a / 8) braking
+        if cut_in_braking > 0 and acc < 0 and has_leader and lead_speed >= v:
+            limit = cut_in_braking  # a leader that is not slower: brake gently, the gap opens by itself
         acc = limit * np.tanh(acc / limit)
         v_next = max(v + acc * h, 0.0)
         step = 0.5 * (v + v_next) * h
@@ -141,7 +143,7 @@ def sample_position(coarse, coarse_v, k, frac, h, kinematic):  # pragma: no cove
 @numba.njit(cache=True)
 def follow_leaders(
     v_now, gap, lead_speed, tau, v_desired, relax, brake_relax, steps, n_sub, h, min_gap_m, urgency_power,
-    velocity_difference, relax_ratio, approach_speed, kinematic,
+    velocity_difference, relax_ratio, approach_speed, cut_in_braking, kinematic,
 ):  # pragma: no cover - compiled  # fmt: skip
     """:func:`follow_leader` for B followers (float64 arrays [B]) sampled every 0.1 s (:func:`sample_position`)
     -> positions [B, steps] (m)."""
@@ -153,7 +155,7 @@ def follow_leaders(
     for b in range(b_count):
         follow_leader(
             v_now[b], gap[b], lead_speed[b], tau[b], v_desired[b], relax[b], brake_relax[b], n_sub, h, min_gap_m,
-            urgency_power, velocity_difference, relax_ratio, approach_speed, coarse, coarse_v,
+            urgency_power, velocity_difference, relax_ratio, approach_speed, cut_in_braking, coarse, coarse_v,
         )  # fmt: skip
         for j in range(steps):
             out[b, j] = sample_position(coarse, coarse_v, lo[j], frac[j], h, kinematic)
@@ -177,6 +179,7 @@ def car_following_rollout(
     approach_speed_mps: float = 0.0,
     kinematic_sampling: bool = False,
     rollout: str = "torch",
+    cut_in_braking_mps2: float = 0.0,
 ) -> torch.Tensor:
     """Longitudinal positions [B, steps] (m from now, every 0.1 s) of a follower under an optimal-velocity law.
 
@@ -192,7 +195,9 @@ def car_following_rollout(
     responds fast enough to reach it within the horizon (0 = off). With ``approach_speed_mps`` A > 0, behind a
     leader the target speed is ``min(max(v_desired, lead_speed + A), gap / tau)``: a follower closes up to its
     headway at up to A m/s faster than its leader whatever its decoded desired speed (0 = off). The leader keeps
-    its speed. Integrated with
+    its speed. With ``cut_in_braking_mps2`` B > 0, behind a leader that is not slower than the follower the braking is
+    soft-limited at B (``B tanh(a / B)``) instead of 8 m/s^2: a follower cut in on by a car at its own speed brakes
+    gently and lets the gap open, as the ACC model's constant-acceleration heuristic does (0 = off). Integrated with
     ``substep_s`` steps (semi-implicit in v, exact positions for piecewise-constant acceleration) and sampled at
     0.1 s on that motion with ``kinematic_sampling`` (the samples' speed is continuous), else by linear
     interpolation between substeps (the samples' speed jumps at every substep, and their acceleration spikes).
@@ -220,6 +225,7 @@ def car_following_rollout(
             bool(velocity_difference),
             float(relax_headway_ratio),
             float(approach_speed_mps),
+            float(cut_in_braking_mps2),
             bool(kinematic_sampling),
         )
         return torch.as_tensor(out, dtype=v_now.dtype, device=v_now.device)
@@ -250,7 +256,10 @@ def car_following_rollout(
             half_rate = 0.5 / relax_now
             gain = torch.minimum((STRING_MARGIN / tau - half_rate).clamp(min=0.0), 1.0 / h - half_rate)
             acc = acc + torch.where(behind_leader & (follow < speed_cap), gain, 0.0) * (lead_speed - v)
-        acc = torch.where(acc > 0, 3.0 * torch.tanh(acc / 3.0), 8.0 * torch.tanh(acc / 8.0))  # soft limits, m/s^2
+        braking_limit = 8.0
+        if cut_in_braking_mps2 > 0:  # a leader that is not slower: brake gently
+            braking_limit = torch.where(has_leader & (lead_speed >= v), cut_in_braking_mps2, 8.0)
+        acc = torch.where(acc > 0, 3.0 * torch.tanh(acc / 3.0), braking_limit * torch.tanh(acc / braking_limit))
         v_next = (v + acc * h).clamp(min=0.0)
         step = 0.5 * (v + v_next) * h
         x = x + step

@@ -179,6 +179,7 @@ class CpuTAE:
         self.velocity_difference = bool(cfg.velocity_difference)
         self.relax_ratio = float(cfg.relax_headway_ratio)
         self.approach_speed = float(cfg.approach_speed_mps)
+        self.cut_in_braking = float(cfg.cut_in_braking_mps2)
         self.kinematic_sampling = bool(cfg.kinematic_sampling)
         self._buffers: dict[tuple[int, int], tuple[np.ndarray, ...]] = {}
 
@@ -374,4 +375,5 @@ class CpuTAE:
             self.relax_ratio,
             self.approach_speed,
             self.kinematic_sampling,
+            self.cut_in_braking,
         )

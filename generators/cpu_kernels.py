@@ -432,6 +432,7 @@ def decode_plans(
     relax_ratio,
     approach_speed,
     kinematic,
+    cut_in_braking,
 ):  # pragma: no cover - compiled
     """Behavior latents, decoder layers and the car-following rollout -> (plans [B, F, 2] in the frame of
     ``origin`` [B, 2] (m), desired speeds [B] (m/s), finite [B] bool); see
@@ -468,8 +469,8 @@ def decode_plans(
         tau = np.float64(np.exp(np.float32(mu) + np.float32(sigma) * u[b]))
         _follow_leader(
             np.float64(lead[b, 3]), np.float64(lead[b, 0]), np.float64(lead[b, 1]), tau, np.float64(vd), relax,
-            brake_relax, n_sub, h, MIN_GAP_M, urgency_power, velocity_difference, relax_ratio, approach_speed, coarse,
-            coarse_v,
+            brake_relax, n_sub, h, MIN_GAP_M, urgency_power, velocity_difference, relax_ratio, approach_speed,
+            cut_in_braking, coarse, coarse_v,
         )  # fmt: skip
         ox = origin[b, 0]
         oy = origin[b, 1]

@@ -89,6 +89,9 @@ class TAEConfig:
             (m/s), capped by ``gap / tau`` as ever, so a follower commanded a shorter headway than it keeps closes up
             to it whatever its decoded desired speed (the prediction loss pulls that to the present speed); 0 = off
             (as in checkpoints of 0.3.0 and before), else within (0, 15].
+        cut_in_braking_mps2: behind a leader that is not slower than the follower, the rollout's braking is
+            soft-limited at this (m/s^2) instead of 8, as the ACC model's constant-acceleration heuristic brakes
+            gently for a car that cuts in at the follower's speed; 0 = off (as in checkpoints of 0.3.0 and before).
         kinematic_sampling: the rollout's 0.1 s samples lie on its constant-acceleration substeps, so a plan's speed
             is continuous; off = linear between substeps (as in checkpoints of 0.3.0 and before), whose speed jumps
             every 0.3 s and whose acceleration spikes to 3x the rollout's.
@@ -181,6 +184,15 @@ class TAEConfig:
             "up to 15)",
         },
     )
+    cut_in_braking_mps2: float = field(
+        default=0.0,
+        metadata={
+            "flag": "--cut-in-braking",
+            "metavar": "B",
+            "help": "behind a leader that is not slower, the car-following rollout brakes at most about B m/s^2, so "
+            "a driver cut in on lets the gap open instead of braking to its headway (default 0: off; else 0.5 to 8)",
+        },
+    )
     kinematic_sampling: bool = field(
         default=False,
         metadata={
@@ -257,6 +269,10 @@ class TAEConfig:
         if not (isinstance(approach, int | float) and 0.0 <= approach <= 15.0):
             raise ValueError(f"approach_speed_mps must be 0 (off) or within (0, 15] m/s, got {approach!r}")
         object.__setattr__(self, "approach_speed_mps", float(approach))
+        cut_in = self.cut_in_braking_mps2
+        if not (isinstance(cut_in, int | float) and (cut_in == 0 or 0.5 <= cut_in <= 8.0)):
+            raise ValueError(f"cut_in_braking_mps2 must be 0 (off) or within [0.5, 8] m/s^2, got {cut_in!r}")
+        object.__setattr__(self, "cut_in_braking_mps2", float(cut_in))
         for name in (
             "velocity_difference",
             "kinematic_sampling",
@@ -466,6 +482,7 @@ class TAE(nn.Module):
             velocity_difference=cfg.velocity_difference,
             relax_headway_ratio=cfg.relax_headway_ratio,
             approach_speed_mps=cfg.approach_speed_mps,
+            cut_in_braking_mps2=cfg.cut_in_braking_mps2,
             kinematic_sampling=cfg.kinematic_sampling,
             rollout=rollout,
         )

@@ -44,6 +44,7 @@ OPTION_CHANGES = {
     "gauss_dim": 4,
     "decoder_hidden": 64,
     "refiner": True,
+    "cut_in_braking_mps2": 2.0,
 }
 #: The options only the encoder (or the variant choice) reads (the intention head's input: tests/test_cpu_inference.py).
 ENCODER_OPTIONS = {
@@ -195,6 +196,7 @@ def test_numba_rollout_reads_every_rollout_option():
         "relax_headway_ratio": 0.0,
         "approach_speed_mps": 0.0,
         "kinematic_sampling": False,
+        "cut_in_braking_mps2": 0.0,
     }
     changes = {
         "min_gap_m": 12.0,
@@ -205,6 +207,7 @@ def test_numba_rollout_reads_every_rollout_option():
         "relax_headway_ratio": 0.5,
         "approach_speed_mps": 6.0,
         "kinematic_sampling": True,
+        "cut_in_braking_mps2": 2.0,
     }
     #: m, the least change each keyword must make (the sampling moves positions within a substep only)
     least = {"kinematic_sampling": 1e-3}
@@ -371,3 +374,19 @@ def test_kinematic_sampling_keeps_the_plans_speed_continuous():
         peak[kinematic] = (float(accel.max()), float(accel.min()))
     assert peak[True][0] <= 3.0 + 1e-6 and peak[True][1] >= -8.0 - 1e-6, peak
     assert peak[False][0] > 4.0 or peak[False][1] < -10.0, peak
+
+
+def test_a_follower_cut_in_on_at_its_own_speed_brakes_gently_with_the_cut_in_option():
+    """A car at the follower's speed 12 m ahead (time headway 0.5 s against a commanded 2 s): the optimal-velocity
+    law slows it to 14 m/s within 3 s; with ``cut_in_braking_mps2`` the braking stays about that limit."""
+    one = lambda v: torch.tensor([v], dtype=torch.float64)  # noqa: E731
+    args = (one(24.0), one(12.0), one(24.0), one(2.0), one(26.0), one(2.0), 30)
+    for rollout in ("torch", "numba"):
+        plain = car_following_rollout(*args, rollout=rollout)[0].numpy()
+        gentle = car_following_rollout(*args, rollout=rollout, cut_in_braking_mps2=2.0)[0].numpy()
+        speed = lambda x: np.diff(np.concatenate([[0.0], x])) / 0.1  # noqa: E731
+        assert speed(plain).min() < 15.0  # the plain law drops the follower's speed by 10 m/s
+        assert speed(gentle).min() > 24.0 - 2.0 * 3.0 - 0.5 and gentle[-1] > plain[-1] + 10.0
+        # a slower leader still gets the full braking
+        slow = car_following_rollout(*args[:2], one(18.0), *args[3:], rollout=rollout, cut_in_braking_mps2=2.0)
+        assert speed(slow[0].numpy()).min() < 15.0
