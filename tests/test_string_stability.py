@@ -62,6 +62,12 @@ HEADWAY_OPTIONS = {
     "approach_6": {"approach_speed_mps": 6.0, "braking_urgency_power": 1.0},
     "both": {"relax_headway_ratio": 0.5, "approach_speed_mps": 6.0, "braking_urgency_power": 1.0},
     "both_ratio_1": {"relax_headway_ratio": 1.0, "approach_speed_mps": 6.0, "braking_urgency_power": 1.0},
+    "both_cut_in_2": {
+        "relax_headway_ratio": 0.5,
+        "approach_speed_mps": 6.0,
+        "braking_urgency_power": 1.0,
+        "cut_in_braking_mps2": 2.0,
+    },
 }
 DESIRED_MPS = (V_DESIRED_MPS, V_EQ_MPS + 1.0)
 CASES = list(itertools.product(PRIORS, SCORES, RELAX_S))
