@@ -1,6 +1,6 @@
 """The ``tae-stress train-generator`` and ``eval-generator`` subcommands.
 
-train-generator's options that set :class:`generators.training.TrainConfig` and :class:`generators.tae.TAEConfig`
+train-generator's options that set :class:`generators.training.TrainConfig` and :class:`generators.tae_config.TAEConfig`
 are declared once, on those dataclasses' fields (:mod:`generators.field_options`).
 """
 
