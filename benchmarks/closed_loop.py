@@ -388,6 +388,11 @@ def main(argv: list[str] | None = None) -> int:
                 help="also force this intention on every TAE vehicle (commanded versus done lane changes)",
             )
     args = parser.parse_args(argv)
+    given = json_dict_arg(args.env_config).get("checkpoint")
+    if given is not None:  # one checkpoint for the episodes, the prior and the result's provenance
+        if args.checkpoint and args.checkpoint != given:
+            parser.error(f"--checkpoint {args.checkpoint} and --env-config's checkpoint {given} differ; give one")
+        args.checkpoint = given
     if args.checkpoint and not Path(args.checkpoint).is_file():
         parser.error(f"--checkpoint {args.checkpoint}: no such file (give a TAE .safetensors checkpoint)")
     result = realism(args) if args.mode == "realism" else sweep(args)

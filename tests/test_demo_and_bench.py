@@ -170,6 +170,13 @@ def test_closed_loop_benchmark_drives_traffic_with_the_given_checkpoint(tmp_path
     assert result["episodes"] == 1 and 0.0 < result["tae_control_share"] <= 1.0
     rates = result["lane_change_rates"]
     assert rates["tae_vehicle_km"] > 0 and rates["done_per_vehicle_km"] >= 0
+    # a checkpoint given in --env-config is the one the result names too
+    argv = ["realism", "--episodes", "1", "--workers", "1", "--json", str(out)]
+    argv += ["--env-config", json.dumps({"vehicles_count": 12, "checkpoint": str(older)})]
+    assert closed_loop.main(argv) == 0
+    assert json.loads(out.read_text())["checkpoint"] == {"path": str(older), "sha256": file_sha256(older)}
+    with pytest.raises(SystemExit):
+        closed_loop.main([*argv, "--checkpoint", str(default_checkpoint_path())])
 
 
 def test_closed_loop_lane_change_rates_count_the_decisions_overrides():
