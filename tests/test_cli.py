@@ -170,6 +170,8 @@ def test_train_generator_options_come_from_the_config_fields():
         "relax_headway_ratio",
         "approach_speed_mps",
         "kinematic_sampling",
+        "refiner",
+        "cut_in_braking_mps2",
     }
 
 

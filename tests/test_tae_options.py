@@ -50,6 +50,8 @@ def test_train_generator_lists_the_options():
         "--no-velocity-difference",
         "--intention-headway-input",
         "--lane-kinematics-input",
+        "--refiner",
+        "--cut-in-braking",
     ):
         assert flag in text
 
