@@ -11,6 +11,17 @@ N_INTENTIONS = 3
 VARIANTS = ("tae", "vanilla")
 
 
+#: The rollout's numeric options: (field, whether a value is allowed, the allowed values in words).
+_RANGES = (
+    ("desired_speed_margin", lambda v: 0.0 <= v <= 10.0, "within [0, 10] m/s"),
+    ("braking_relax_s", lambda v: v == 0 or SUBSTEP_S <= v <= 5.0, f"0 (off) or within [{SUBSTEP_S}, 5] s"),
+    ("braking_urgency_power", lambda v: 0.0 <= v <= 4.0, "0 (off) or within (0, 4]"),
+    ("relax_headway_ratio", lambda v: v == 0 or 0.1 <= v <= 2.0, "0 (off) or within [0.1, 2]"),
+    ("approach_speed_mps", lambda v: 0.0 <= v <= 15.0, "0 (off) or within (0, 15] m/s"),
+    ("cut_in_braking_mps2", lambda v: v == 0 or 0.5 <= v <= 8.0, "0 (off) or within [0.5, 8] m/s^2"),
+)
+
+
 @dataclass(frozen=True)
 class TAEConfig:
     """Network sizes and the fitted aggressiveness prior.
@@ -212,29 +223,11 @@ class TAEConfig:
             raise ValueError(f"actor_channels must be even, got {self.actor_channels}")
         if self.decoder_context_dim < 0:
             raise ValueError(f"decoder_context_dim must be >= 0, got {self.decoder_context_dim!r}")
-        if not (isinstance(self.desired_speed_margin, int | float) and 0.0 <= self.desired_speed_margin <= 10.0):
-            raise ValueError(f"desired_speed_margin must be within [0, 10] m/s, got {self.desired_speed_margin!r}")
-        object.__setattr__(self, "desired_speed_margin", float(self.desired_speed_margin))
-        brake = self.braking_relax_s
-        if not (isinstance(brake, int | float) and (brake == 0 or SUBSTEP_S <= brake <= 5.0)):
-            raise ValueError(f"braking_relax_s must be 0 (off) or within [{SUBSTEP_S}, 5] s, got {brake!r}")
-        object.__setattr__(self, "braking_relax_s", float(brake))
-        power = self.braking_urgency_power
-        if not (isinstance(power, int | float) and 0.0 <= power <= 4.0):
-            raise ValueError(f"braking_urgency_power must be 0 (off) or within (0, 4], got {power!r}")
-        object.__setattr__(self, "braking_urgency_power", float(power))
-        ratio = self.relax_headway_ratio
-        if not (isinstance(ratio, int | float) and (ratio == 0 or 0.1 <= ratio <= 2.0)):
-            raise ValueError(f"relax_headway_ratio must be 0 (off) or within [0.1, 2], got {ratio!r}")
-        object.__setattr__(self, "relax_headway_ratio", float(ratio))
-        approach = self.approach_speed_mps
-        if not (isinstance(approach, int | float) and 0.0 <= approach <= 15.0):
-            raise ValueError(f"approach_speed_mps must be 0 (off) or within (0, 15] m/s, got {approach!r}")
-        object.__setattr__(self, "approach_speed_mps", float(approach))
-        cut_in = self.cut_in_braking_mps2
-        if not (isinstance(cut_in, int | float) and (cut_in == 0 or 0.5 <= cut_in <= 8.0)):
-            raise ValueError(f"cut_in_braking_mps2 must be 0 (off) or within [0.5, 8] m/s^2, got {cut_in!r}")
-        object.__setattr__(self, "cut_in_braking_mps2", float(cut_in))
+        for name, ok, allowed in _RANGES:
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and ok(value)):
+                raise ValueError(f"{name} must be {allowed}, got {value!r}")
+            object.__setattr__(self, name, float(value))
         for name in (
             "velocity_difference",
             "kinematic_sampling",
