@@ -556,9 +556,11 @@ class TAEStressEnvV1(TAEStressEnv):
       at the headway its program commands, so swept traffic needs no warm-up). Every other key is as in v0, which
       stays frozen with its own checkpoint.
       Within v1: the bundled TAE was retrained on the population whose drivers follow the ACC model and make tight
-      cut-ins (sha256 ``b32ec9df...``; the one before, ``47c4f8a0...``, is in git history at ``3d8cf5c``),
-      and the default ``lane_change_safety`` became ``"population"``: the decision's changes also pass the
-      population's safety test, as the changes of the drivers it learned from did.
+      cut-ins (``47c4f8a0...`` before, in git history at ``3d8cf5c``), and the default ``lane_change_safety``
+      became ``"population"``: the decision's changes also pass the population's safety test, as the changes of
+      the drivers it learned from did. Then it was retrained with the rollout's gentle braking behind a leader
+      that is not slower (``cut_in_braking_mps2=2``, sha256 ``ee164864...``; the one before, ``b32ec9df...``, is
+      in git history at ``0b50c88``), which removes most dips below 15 m/s after same-speed cut-ins.
     """
 
     VERSION = "v1"
